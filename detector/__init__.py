@@ -1,0 +1,1 @@
+"""The calibrated detection pipeline: features, matching, self-calibration, comparison, reports."""

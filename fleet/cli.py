@@ -1,0 +1,68 @@
+"""``fleetwatch``: one console script; each subcommand lives beside the code it drives.
+
+Each command module exposes ``configure(parser)`` (adds its arguments) and ``run(args) -> int``, and
+keeps heavy imports (torch, zenoh) inside ``run`` so ``fleetwatch --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from fleet.conf import ConfigError
+
+# command -> (module, one-line help). The module owns the command's arguments and behaviour.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "detect": ("detector.cli_detect", "compare a query image with a reference image"),
+    "calibrate": ("detector.cli_calibrate", "self-calibrate the match threshold Δ for a camera"),
+    "sim": ("agents.sim.cli", "simulated inspection site: export datasets"),
+    "eval": ("detector.evaluate", "score the pipeline on a dataset with ground truth"),
+    "agent": ("agents.agent", "run a robot agent that publishes frames and poses"),
+    "store": ("store.cli", "record clean runs, serve references"),
+    "detect-service": ("detector.service", "run the detector service on the bus"),
+    "replay": ("store.replay", "publish an MCAP recording into the bus"),
+    "up": ("fleet.up", "run the whole local fleet demo on this machine"),
+    "monitor": ("monitor.server", "serve the anomaly monitor web page"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fleetwatch", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_) in COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name and e.name.split(".")[0] in ("agents", "detector", "store", "fleet", "monitor"):
+                continue  # a component not built into this install
+            raise
+        p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip().splitlines()[0])
+        mod.configure(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except ConfigError as e:
+        print(f"fleetwatch {args.command}: configuration error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

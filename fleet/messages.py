@@ -1,0 +1,163 @@
+"""Messages on the bus: msgspec Structs encoded as msgpack, each with a schema version.
+
+Every put carries an ``Attachment`` (sequence number, source timestamp, source id — the rmw_zenoh
+convention), so a receiver can count gaps and measure latency without decoding the payload.
+A decoder that meets a newer ``schema`` rejects the message with a clear error instead of misreading it.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import msgspec
+
+from detector.features import ENCODER, Features, decoder
+from detector.report import Report
+from fleet.geometry import CameraModel, Pose
+
+SCHEMA_VERSION = 1
+
+
+class Attachment(msgspec.Struct, array_like=True):
+    seq: int
+    stamp_ns: int  # source timestamp, ns since the epoch
+    source: str  # publisher id (robot id, detector id)
+
+
+class Frame(msgspec.Struct, tag="frame"):
+    """One camera image. ``encoding`` is ``jpeg`` (default), ``png`` or ``raw`` (BGR8, row-major)."""
+
+    robot_id: str
+    camera: str
+    stamp: float  # capture time, seconds (robot clock, same clock as poses)
+    seq: int
+    encoding: Literal["jpeg", "png", "raw"]
+    width: int
+    height: int
+    data: bytes
+    schema: int = SCHEMA_VERSION
+
+
+class PoseMsg(msgspec.Struct, tag="pose"):
+    """Lidar-odometry pose of the robot *base* in the map frame."""
+
+    robot_id: str
+    stamp: float
+    seq: int
+    pose: Pose
+    frame_id: str = "map"
+    schema: int = SCHEMA_VERSION
+
+
+class AnomalyReport(msgspec.Struct, tag="anomalies"):
+    """The detector's verdict on one frame, with what a monitor needs to show before/after."""
+
+    robot_id: str
+    camera: str
+    stamp: float
+    seq: int  # the frame's sequence number
+    detector_id: str
+    report: Report
+    camera_pose: Pose | None = None  # map ← camera at the frame's stamp (interpolated), if known
+    intrinsics: CameraModel | None = None
+    reference_id: str = ""  # keyframe id in the store
+    reference_pose: Pose | None = None
+    query_jpeg: bytes = b""  # the query frame (only when regions were found)
+    reference_jpeg: bytes = b""  # the reference frame it was compared with
+    latency_ms: float = 0.0  # frame capture → report publish
+    schema: int = SCHEMA_VERSION
+
+
+class Stats(msgspec.Struct, tag="stats"):
+    """Periodic health of a detector for one robot."""
+
+    robot_id: str
+    detector_id: str
+    stamp: float
+    fps: float
+    latency_ms_p50: float
+    latency_ms_p95: float
+    frames: int
+    reports: int
+    drops: int
+    errors: int
+    cannot_compare: int
+    deltas: dict[str, float] = {}  # calibrated Δ per camera
+    schema: int = SCHEMA_VERSION
+
+
+class ReferenceQuery(msgspec.Struct, tag="refquery"):
+    """Ask the store for reference keyframes near a camera pose."""
+
+    robot_id: str
+    camera: str
+    camera_pose: Pose
+    top_k: int = 3
+    max_distance: float = 1.0
+    max_angle_deg: float = 30.0
+    backend: str = ""  # features of this backend are returned with each candidate
+    schema: int = SCHEMA_VERSION
+
+
+class Keyframe(msgspec.Struct):
+    keyframe_id: str
+    camera: str
+    stamp: float
+    camera_pose: Pose
+    distance: float
+    angle_deg: float
+    jpeg: bytes
+    features: Features | None = None
+
+
+class ReferenceReply(msgspec.Struct, tag="refreply"):
+    candidates: list[Keyframe]
+    delta: float | None = None  # the store's calibrated Δ for this camera and backend
+    reason: str = ""  # why no candidate: empty store, nothing within limits...
+    schema: int = SCHEMA_VERSION
+
+
+Message = Frame | PoseMsg | AnomalyReport | Stats | ReferenceQuery | ReferenceReply
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid fleetwatch message (the reason says what is wrong)."""
+
+
+_DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    return ENCODER.encode(msg)
+
+
+def decode(data: bytes, typ: type):
+    """Decode ``data`` as ``typ``; any failure (garbage, wrong type, newer schema) is a ``MessageError``."""
+    dec = _DECODERS.get(typ)
+    if dec is None:
+        dec = _DECODERS[typ] = decoder(typ)
+    try:
+        msg = dec.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, KeyError, TypeError) as e:
+        raise MessageError(f"malformed {getattr(typ, '__name__', typ)} message: {e}") from e
+    if getattr(msg, "schema", SCHEMA_VERSION) > SCHEMA_VERSION:
+        raise MessageError(f"schema {msg.schema} is newer than this build understands ({SCHEMA_VERSION})")
+    return msg
+
+
+_ATT_ENC = msgspec.msgpack.Encoder()
+_ATT_DEC = msgspec.msgpack.Decoder(Attachment)
+
+
+def attachment(seq: int, source: str, stamp_ns: int | None = None) -> bytes:
+    return _ATT_ENC.encode(Attachment(seq, time.time_ns() if stamp_ns is None else stamp_ns, source))
+
+
+def read_attachment(data: bytes | None) -> Attachment | None:
+    if not data:
+        return None
+    try:
+        return _ATT_DEC.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None

@@ -1,0 +1,1 @@
+"""The shared reference store: clean runs recorded to MCAP, keyframes indexed by pose, queried over Zenoh."""
