@@ -7,11 +7,11 @@ checked by the component's own ``default_conf`` merge, which lists the valid key
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
 import msgspec
+import tomllib
 from msgspec import field
 
 from fleet import keys
