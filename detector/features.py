@@ -95,6 +95,14 @@ class FeatureError(ValueError):
     """An image or feature set a backend cannot work with (empty, wrong dtype, mismatched backend)."""
 
 
+class WeightsError(FeatureError):
+    """Model weights that cannot be found, read or fitted to the network; the message says how to fix it."""
+
+
+class WeightsNotFoundError(WeightsError, FileNotFoundError):
+    """A weights file, folder or package that is not there; the message names it and where to get it."""
+
+
 def as_gray(image: np.ndarray) -> np.ndarray:
     """Validate an image (H×W or H×W×3 BGR, uint8) and return it as H×W uint8 grey."""
     import cv2

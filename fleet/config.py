@@ -76,6 +76,7 @@ class MonitorConf(msgspec.Struct, forbid_unknown_fields=True):
     port: int = 8765
     database: str = "monitor.sqlite"
     merge_radius_m: float = 1.0
+    settings: dict[str, Any] = {}  # monitor.server.default_conf overrides (keep_images, max_range_m, ...)
 
 
 class FleetConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -92,6 +93,17 @@ class FleetConfig(msgspec.Struct, forbid_unknown_fields=True):
             if r.robot_id == robot_id:
                 return r
         raise ConfigError(f"robot {robot_id!r} is not in the config (robots: {[r.robot_id for r in self.robots]})")
+
+    def backend_conf(self) -> dict[str, Any]:
+        """``[detector.backend_conf]`` with ``detector.weights_dir`` filled in and resolved from this file's folder.
+
+        Only the paper stack (``superpoint-superglue``) reads weight files from a folder the user names.
+        """
+        bc = dict(self.detector.backend_conf)
+        wd = bc.get("weights_dir") or self.detector.weights_dir
+        if self.detector.backend == "superpoint-superglue" and wd:
+            bc["weights_dir"] = str(self.path(wd))
+        return bc
 
     def path(self, p: str) -> Path:
         """Resolve a path from the config relative to the config file's directory."""

@@ -137,7 +137,8 @@ def write_tum(path: str | Path, poses: Iterable[StampedPose]) -> None:
     """Write poses in TUM format, one per line."""
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for p in poses:
-        lines.append(" ".join(f"{x:.9g}" for x in (p.stamp, *p.pose.position, *p.pose.orientation)))
+        # %.6f for the stamp: %g would round epoch-scale seconds to whole seconds
+        lines.append(f"{p.stamp:.6f} " + " ".join(f"{x:.9g}" for x in (*p.pose.position, *p.pose.orientation)))
     Path(path).write_text("\n".join(lines) + "\n")
 
 

@@ -68,3 +68,11 @@ def test_merge_conf_rejects_unknown_keys_listing_valid_ones():
         merge_conf(d, {"c": 1}, "x")
     with pytest.raises(ConfigError, match=r"x.nested: unknown setting 'z'"):
         merge_conf(d, {"nested": {"z": 1}}, "x")
+
+
+def test_weights_dir_resolves_from_the_config_folder(tmp_path):
+    text = GOOD + '\n[detector]\nbackend = "superpoint-superglue"\nweights_dir = "weights"\n'
+    (tmp_path / "fleet.toml").write_text(text)
+    cfg = config.load(tmp_path / "fleet.toml")
+    assert cfg.backend_conf() == {"weights_dir": str(tmp_path.resolve() / "weights")}
+    assert config.loads(GOOD).backend_conf() == {}

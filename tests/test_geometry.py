@@ -57,7 +57,7 @@ def test_angle_between_optical_axes():
 
 
 def test_tum_round_trip_and_errors(tmp_path):
-    poses = [StampedPose(float(i) / 20, yaw(i, (i * 0.1, 0, 0))) for i in range(5)]
+    poses = [StampedPose(1765584000.0 + i / 20, yaw(i, (i * 0.1, 0, 0))) for i in range(5)]
     p = tmp_path / "poses.txt"
     write_tum(p, poses)
     back = read_tum(p)

@@ -1,0 +1,416 @@
+"""Where a robot agent's frames and poses come from: one time-ordered event stream per source.
+
+Source strings (``kind:argument[:key=value]...``)::
+
+    sim:SITE[:seed=N][:kind=reference|query][:run=N][:path=main|second][:frames=N|:duration=S]
+        [:nuisances=none|mild|hard][:changes=none]           the simulator (``agents.sim``): site seed,
+                                                             run seed, route, length, difficulty
+    folder:RUN_DIR[:camera=NAME]                             a run directory (docs/dataset.md)
+    camera:INDEX|URL|VIDEO[:poses=TUM_FILE][:camera=NAME]    a camera or video file (cv2.VideoCapture)
+    mcap:FILE.mcap[:robot=ID]                                a fleetwatch recording
+
+Every source yields ``PoseEvent`` and ``ImageEvent`` in stamp order, stamps in the *source's* clock
+(seconds); the agent maps them onto the wall clock and paces publishing. Why one stream rather than two
+iterators: poses (lidar odometry, ~20 Hz) and frames (~5 Hz) must interleave exactly as they happened,
+or a detector interpolating the camera pose would see a frame before the poses that bracket it.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import re
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleet.geometry import CameraModel, Pose, StampedPose
+
+log = logging.getLogger(__name__)
+
+KINDS = ("sim", "folder", "camera", "mcap")
+
+
+class SourceError(ValueError):
+    """A source string or source that cannot be used; the message says what is wrong and what is valid."""
+
+
+@dataclass(frozen=True)
+class PoseEvent:
+    """A pose of the robot base in the map at ``stamp`` (source clock, seconds)."""
+
+    stamp: float
+    pose: Pose
+
+
+@dataclass(frozen=True, eq=False)
+class ImageEvent:
+    """One camera image: either decoded (``image``, BGR uint8 H×W×3) or already encoded (``data``)."""
+
+    stamp: float
+    camera: str
+    image: np.ndarray | None = None
+    encoding: str | None = None  # of ``data``: jpeg | png | raw
+    data: bytes | None = None
+    width: int = 0
+    height: int = 0
+
+    def bgr(self) -> np.ndarray:
+        """The image as BGR uint8, decoding ``data`` if needed (``SourceError`` when it does not decode)."""
+        if self.image is not None:
+            return self.image
+        if self.encoding == "raw":
+            return np.frombuffer(self.data or b"", np.uint8).reshape(self.height, self.width, 3)
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(self.data or b"", np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SourceError(f"frame of camera {self.camera!r} at {self.stamp:.3f} does not decode as {self.encoding}")
+        return img
+
+
+Event = PoseEvent | ImageEvent
+
+
+@dataclass
+class SourceSpec:
+    kind: str
+    arg: str
+    options: dict[str, str] = field(default_factory=dict)
+
+
+_OPTION = re.compile(r"^[A-Za-z_]+=")
+_OPTIONS: dict[str, tuple[str, ...]] = {
+    "sim": ("seed", "kind", "run", "path", "frames", "duration", "nuisances", "changes"),
+    "folder": ("camera",),
+    "camera": ("poses", "camera"),
+    "mcap": ("robot",),
+}
+
+
+def parse_source(spec: str) -> SourceSpec:
+    """Split ``kind:arg[:k=v]...``; trailing ``k=v`` chunks are options (so URLs with ``:`` survive)."""
+    kind, sep, rest = str(spec).partition(":")
+    if not sep or kind not in KINDS or not rest:
+        raise SourceError(
+            f"source {spec!r}: expected KIND:ARG with KIND one of {', '.join(KINDS)} "
+            "(e.g. sim:office:seed=1, folder:runs/ref, camera:0, mcap:run.mcap)"
+        )
+    chunks = rest.split(":")
+    options: dict[str, str] = {}
+    while len(chunks) > 1 and _OPTION.match(chunks[-1]):
+        k, _, v = chunks.pop().partition("=")
+        if k not in _OPTIONS[kind]:
+            raise SourceError(f"source {spec!r}: unknown option {k!r} for {kind} (valid: {', '.join(_OPTIONS[kind])})")
+        options[k] = v
+    arg = ":".join(chunks)
+    if not arg:
+        raise SourceError(f"source {spec!r}: missing the {kind} argument")
+    return SourceSpec(kind, arg, options)
+
+
+class Source:
+    """A stream of events. ``cameras`` maps camera name → (intrinsics, extrinsics) where the source knows
+    them (else the agent takes them from ``fleet.toml``). ``live``: events arrive in real time and cannot
+    be replayed (a camera), so the agent must not loop it."""
+
+    live = False
+
+    def __init__(self, spec: str) -> None:
+        self.spec = spec
+        self.cameras: dict[str, tuple[CameraModel, Pose]] = {}
+
+    def events(self) -> Iterator[Event]:
+        """One pass over the source, in stamp order; call again to loop (non-live sources)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release devices and files."""
+
+    def __enter__(self) -> Source:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _merge(poses: list[StampedPose], frames: Iterator[ImageEvent]) -> Iterator[Event]:
+    """Interleave poses and frames by stamp; at equal stamps the pose comes first."""
+    pose_events = ((p.stamp, 0, PoseEvent(p.stamp, p.pose)) for p in poses)
+    frame_events = ((f.stamp, 1, f) for f in frames)
+    for _, _, ev in heapq.merge(pose_events, frame_events, key=lambda t: (t[0], t[1])):
+        yield ev
+
+
+def prefetched(items: Iterator[Any], depth: int = 2) -> Iterator[Any]:
+    """Produce ``items`` in a worker thread, ``depth`` ahead, so a slow producer (the renderer) overlaps
+    with the agent's waiting instead of delaying the poses due meanwhile. The worker stops when the
+    consumer does (generator closed)."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def work() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        q.put((True, item), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put((True, done))
+        except BaseException as e:  # re-raised in the consumer
+            q.put((False, e))
+
+    worker = threading.Thread(target=work, name="source-prefetch", daemon=True)
+    worker.start()
+    try:
+        while True:
+            ok, item = q.get()
+            if not ok:
+                raise item
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        while worker.is_alive():
+            try:
+                q.get(timeout=0.1)
+            except queue.Empty:
+                pass
+        worker.join()
+
+
+class FolderSource(Source):
+    """A run directory (``camera.toml``, ``frames.txt``, ``poses.txt``): images load one at a time."""
+
+    def __init__(self, spec: str, run_dir: str, camera: str | None = None) -> None:
+        super().__init__(spec)
+        from fleet.dataset import DatasetError, read_run
+
+        try:
+            self.run, problems = read_run(run_dir)
+        except DatasetError as e:
+            raise SourceError(f"source {spec!r}: {e}") from e
+        for p in problems:
+            log.warning("%s: %s", spec, p)
+        if not self.run.frames:
+            raise SourceError(f"source {spec!r}: {run_dir}/frames.txt lists no frames")
+        self.camera = camera or self.run.camera_name
+        self.cameras = {self.camera: (self.run.camera, self.run.extrinsics)}
+
+    def _frames(self) -> Iterator[ImageEvent]:
+        for i, (stamp, path) in enumerate(self.run.frames):
+            if i in self.run.missing:
+                continue
+            data = path.read_bytes()
+            suffix = path.suffix.lower()
+            if suffix in (".jpg", ".jpeg"):
+                yield ImageEvent(stamp, self.camera, encoding="jpeg", data=data,
+                                 width=self.run.camera.width, height=self.run.camera.height)
+            else:  # decode anything else (PNG, ...) and let the agent encode
+                try:
+                    yield ImageEvent(stamp, self.camera, image=self.run.image(i))
+                except ValueError as e:
+                    log.warning("%s: skipping frame %s: %s", self.spec, path, e)
+
+    def events(self) -> Iterator[Event]:
+        return _merge(self.run.poses, self._frames())
+
+
+class McapSource(Source):
+    """A fleetwatch recording: frames keep their encoded bytes (no re-encoding when encodings agree)."""
+
+    def __init__(self, spec: str, path: str, robot: str | None = None) -> None:
+        super().__init__(spec)
+        from store import mcap_io
+
+        if not Path(path).is_file():
+            raise SourceError(f"source {spec!r}: recording {path} does not exist")
+        try:
+            robots = sorted({r for kind, r, _ in mcap_io.wire_channels(path) if kind in ("pose", "frame")})
+            infos = mcap_io.read_camera_info(path)
+        except mcap_io.McapFormatError as e:
+            raise SourceError(f"source {spec!r}: {e}") from e
+        if not robots:
+            raise SourceError(f"source {spec!r}: {path} holds no frames or poses")
+        if robot is None:
+            if len(robots) > 1:
+                raise SourceError(f"source {spec!r}: {path} holds robots {robots}; pick one with :robot=ID")
+            robot = robots[0]
+        elif robot not in robots:
+            raise SourceError(f"source {spec!r}: robot {robot!r} is not in {path} (robots: {robots})")
+        self.path, self.robot = path, robot
+        self.cameras = {cam: v for (r, cam), v in infos.items() if r == robot}
+
+    def events(self) -> Iterator[Event]:
+        from fleet.messages import Frame, PoseMsg
+        from store import mcap_io
+
+        for msg in mcap_io.read_messages(self.path, robots=[self.robot]):
+            if isinstance(msg, PoseMsg):
+                yield PoseEvent(msg.stamp, msg.pose)
+            elif isinstance(msg, Frame):
+                yield ImageEvent(msg.stamp, msg.camera, encoding=msg.encoding, data=msg.data,
+                                 width=msg.width, height=msg.height)
+
+
+class CameraSource(Source):
+    """A live camera (device index or stream URL), or a video file; poses from an optional TUM file.
+
+    Live: frames are stamped at capture (``time.time()``) and the TUM poses are shifted so the first lands
+    at the start (a pose file recorded with the camera). A video file is played on its own clock
+    (frame ``i`` at ``first pose stamp + i / fps``), so it can be looped and scaled like a recording.
+    """
+
+    def __init__(self, spec: str, device: str, poses: str | None = None, camera: str | None = None) -> None:
+        super().__init__(spec)
+        from fleet.geometry import TumFormatError, read_tum
+
+        self.device: int | str = int(device) if device.isdigit() else device
+        self.live = not (isinstance(self.device, str) and Path(self.device).is_file())
+        self.camera = camera or "front"
+        try:
+            self.poses = read_tum(poses) if poses else []
+        except TumFormatError as e:
+            raise SourceError(f"source {spec!r}: {e}") from e
+        self._cap = self._open()
+
+    def _open(self) -> Any:
+        import cv2
+
+        cap = cv2.VideoCapture(self.device)
+        if not cap.isOpened():
+            cap.release()
+            raise SourceError(f"source {self.spec!r}: cannot open camera or video {self.device!r}")
+        return cap
+
+    def events(self) -> Iterator[Event]:
+        if self.live:
+            return self._live_events()
+        return _merge(self.poses, self._file_frames())
+
+    def _file_frames(self) -> Iterator[ImageEvent]:
+        import cv2
+
+        if self._cap is None:
+            self._cap = self._open()
+        fps = self._cap.get(cv2.CAP_PROP_FPS) or 0.0
+        if not fps > 0:
+            raise SourceError(f"source {self.spec!r}: video {self.device} does not state its frame rate")
+        base = self.poses[0].stamp if self.poses else 0.0
+        i = 0
+        try:
+            while True:
+                ok, img = self._cap.read()
+                if not ok:
+                    return
+                yield ImageEvent(base + i / fps, self.camera, image=img)
+                i += 1
+        finally:
+            self._cap.release()
+            self._cap = None  # reopened by the next pass (loop)
+
+    def _live_events(self) -> Iterator[Event]:
+        t0 = time.time()
+        shift = t0 - self.poses[0].stamp if self.poses else 0.0
+        i = 0
+        while True:
+            ok, img = self._cap.read()
+            now = time.time()
+            if not ok:
+                log.warning("%s: camera stopped delivering frames", self.spec)
+                return
+            while i < len(self.poses) and self.poses[i].stamp + shift <= now:
+                yield PoseEvent(self.poses[i].stamp + shift, self.poses[i].pose)
+                i += 1
+            yield ImageEvent(now, self.camera, image=img)
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+class SimSource(Source):
+    """The simulated site of ``agents.sim``: a clean (``reference``) or changed (``query``) pass.
+
+    Each configured camera renders its own pass along the same route (same site, path and run seed); the
+    reported poses come from the first camera's pass. Frames are rendered when they are due.
+    """
+
+    def __init__(self, spec: str, site: str, seed: int = 0, kind: str = "query", *, run_seed: int = 0,
+                 path: str = "main", n_frames: int | None = None, duration: float | None = None,
+                 nuisances: str | None = None, changes: str | None = None,
+                 cameras: dict[str, tuple[CameraModel, Pose, float]] | None = None,
+                 pose_rate_hz: float = 20.0) -> None:
+        super().__init__(spec)
+        if kind not in ("reference", "query"):
+            raise SourceError(f"source {spec!r}: kind {kind!r}; expected reference or query")
+        from agents import sim
+
+        if site not in sim.SITES:
+            raise SourceError(f"source {spec!r}: unknown site {site!r} (valid: {', '.join(sorted(sim.SITES))})")
+        self.site = sim.make_site(site, seed)
+        cams = cameras or {"front": (sim.DEFAULT_CAMERA, sim.DEFAULT_EXTRINSICS, 5.0)}
+        self.runs: dict[str, Any] = {}
+        for name, (model, ext, rate) in cams.items():
+            kw: dict[str, Any] = {"seed": run_seed, "camera": model, "extrinsics": ext, "cam_rate_hz": rate,
+                                  "pose_rate_hz": pose_rate_hz, "path": path}
+            if n_frames is not None or duration is not None:
+                kw["n_frames"] = n_frames if n_frames is not None else max(1, int(duration * rate))
+            if nuisances is not None:
+                kw["nuisances"] = nuisances
+            if changes is not None:
+                kw["changes"] = changes
+            try:
+                self.runs[name] = self.site.run(kind, **kw)
+            except (ValueError, KeyError) as e:
+                raise SourceError(f"source {spec!r}: {e}") from e
+        self.cameras = {name: (model, ext) for name, (model, ext, _rate) in cams.items()}
+
+    @property
+    def poses(self) -> list[StampedPose]:
+        return list(next(iter(self.runs.values())).poses)
+
+    def events(self) -> Iterator[Event]:
+        streams = [((f.stamp, name, ImageEvent(f.stamp, name, image=f.image)) for f in run.frames())
+                   for name, run in self.runs.items()]
+        frames = (ev for _, _, ev in heapq.merge(*streams, key=lambda t: (t[0], t[1])))
+        return _merge(self.poses, prefetched(frames))
+
+
+def open_source(spec: str, cameras: dict[str, tuple[CameraModel, Pose, float]] | None = None,
+                pose_rate_hz: float = 20.0) -> Source:
+    """Open a source string. ``cameras`` (name → intrinsics, extrinsics, rate) is the robot's config,
+    used by the simulator to render what the real robot's cameras would see."""
+    s = parse_source(spec)
+    o = s.options
+    if s.kind == "folder":
+        return FolderSource(spec, s.arg, camera=o.get("camera"))
+    if s.kind == "mcap":
+        return McapSource(spec, s.arg, robot=o.get("robot"))
+    if s.kind == "camera":
+        if "poses" in o and not Path(o["poses"]).is_file():
+            raise SourceError(f"source {spec!r}: pose file {o['poses']} does not exist")
+        return CameraSource(spec, s.arg, poses=o.get("poses"), camera=o.get("camera"))
+    try:
+        seed, run_seed = int(o.get("seed", "0")), int(o.get("run", "0"))
+        n_frames = int(o["frames"]) if "frames" in o else None
+        duration = float(o["duration"]) if "duration" in o else None
+    except ValueError as e:
+        raise SourceError(f"source {spec!r}: seed, run and frames must be integers, duration a number ({e})") from e
+    return SimSource(spec, s.arg, seed=seed, kind=o.get("kind", "query"), run_seed=run_seed,
+                     path=o.get("path", "main"), n_frames=n_frames, duration=duration, nuisances=o.get("nuisances"),
+                     changes=o.get("changes"), cameras=cameras, pose_rate_hz=pose_rate_hz)

@@ -1,0 +1,335 @@
+"""Fleet benchmark: bus overhead per frame, robots one detector sustains, scale-out, store lookup at 100 k.
+
+    python benchmarks/bench_fleet.py [--backend xfeat-lighterglue] [--seconds 20] [--quick]
+
+Everything runs as in ``fleetwatch up``: a router in this process, the store and the detector(s) as
+``spawn`` children, robots published from this process (a simulated query pass of sim site ``demo``,
+rendered once and cached under ``runs/bench/``, replayed with wall-clock stamps, 20 Hz poses).
+
+1. **Latency**: one robot at 1 Hz. ``latency_ms`` (frame put → report put, the publisher's clock) against
+   ``pipeline_ms`` (the detector's own time in extract + compare, measured in the service): the rest is
+   bus + codecs + pose sync + the store query. Target: ≤ 2 % of the per-frame cost.
+2. **Robots sustained** by one detector at 1 Hz per robot: N robots for ``--seconds`` each; sustained
+   while ≥ 95 % of frames get a report and p95 latency < 1 s.
+3. **Scale-out**: the same saturating load served by one and by two detectors (rendezvous-shared).
+4. **Store lookup** at 100 k keyframes (a 10 km patrol, one every 0.1 m): ``KeyframeIndex.query`` and
+   ``ReferenceStore.answer`` (no features), in-process, median of 2000 queries near the path.
+
+Prints a markdown table (paste into BENCHMARKS.md, section "Fleet").
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CAMERA = """
+  [[robots.cameras]]
+  name = "front"
+  rate_hz = 1.0
+  intrinsics = { width = 640, height = 480, fx = 500.0, fy = 500.0, cx = 320.0, cy = 240.0 }
+  extrinsics = { position = [0.2, 0.0, 1.2], orientation = [-0.5, 0.5, -0.5, 0.5] }
+"""
+
+
+def fleet_conf(endpoint: str, n_robots: int, backend: str):
+    from fleet import config
+
+    text = [f'site = "bench"\n[bus]\nmode = "router"\nlisten = ["{endpoint}"]\n',
+            f'[store]\nroot = "{ROOT / "runs" / "bench"}"\nrecord_anomalies = false\n',
+            f'[detector]\nbackend = "{backend}"\n']
+    for i in range(n_robots):
+        text.append(f'[[robots]]\nrobot_id = "r{i + 1}"\npose_rate_hz = 20.0\n{CAMERA}')
+    return config.loads("\n".join(text), "bench fleet.toml", str(ROOT))
+
+
+def sim_runs(conf, seconds: float | None) -> tuple[Path, Path]:
+    from store.record import write_sim_run
+
+    root = conf.path(conf.store.root)
+    cams = list(conf.robots[0].cameras)
+    out = []
+    for kind in ("reference", "query"):
+        p = root / f"bench-demo-{kind}.mcap"
+        if not p.is_file():
+            t0 = time.perf_counter()
+            tmp = p.with_suffix(".partial.mcap")
+            write_sim_run(tmp, "demo", 0, "r1", cams, kind=kind, duration=seconds)
+            tmp.replace(p)
+            print(f"rendered {p} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        out.append(p)
+    return out[0], out[1]
+
+
+def load_query(path: Path):
+    from fleet.geometry import StampedPose
+    from fleet.messages import Frame, PoseMsg
+    from store.mcap_io import read_messages
+
+    frames, poses = [], []
+    for m in read_messages(path):
+        if isinstance(m, Frame):
+            frames.append(m)
+        elif isinstance(m, PoseMsg):
+            poses.append(StampedPose(m.stamp, m.pose))
+    return frames, poses
+
+
+class Robots:
+    """N robots replaying the query pass at ``rate`` Hz (staggered), poses at 20 Hz, wall-clock stamps."""
+
+    def __init__(self, session, conf, frames, poses, n: int, rate: float) -> None:
+        import zenoh
+
+        from fleet import bus, keys
+
+        enc = zenoh.Encoding(bus.MSGPACK)
+        self.ids = [f"r{i + 1}" for i in range(n)]
+        self.img = {r: session.declare_publisher(keys.image(conf.site, r, "front"), encoding=enc, express=True,
+                                                 congestion_control=zenoh.CongestionControl.BLOCK) for r in self.ids}
+        self.pose = {r: session.declare_publisher(keys.pose(conf.site, r), encoding=enc) for r in self.ids}
+        self.frames, self.poses, self.rate = frames, poses, rate
+        self.sent: dict[str, list[tuple[int, float]]] = {r: [] for r in self.ids}
+        self.stop = threading.Event()
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _run(self) -> None:
+        import msgspec
+
+        from fleet import messages
+        from fleet.geometry import interpolate
+
+        run_t0 = self.frames[0].stamp
+        span = self.frames[-1].stamp - run_t0
+        wall0 = time.time()
+        n = len(self.ids)
+        next_frame = {r: wall0 + 0.3 + i / (self.rate * n) for i, r in enumerate(self.ids)}  # poses first
+        seqs = dict.fromkeys(self.ids, 0)
+        pseq = 0
+        offsets = {r: i * span / max(1, n) for i, r in enumerate(self.ids)}  # robots spread along the path
+        next_pose = wall0
+        while not self.stop.is_set():
+            now = time.time()
+            if now >= next_pose:
+                for r in self.ids:
+                    rt = run_t0 + (now - wall0 + offsets[r]) % span
+                    p = interpolate(self.poses, rt, max_gap=1.0)
+                    if p is not None:
+                        self.pose[r].put(messages.encode(messages.PoseMsg(r, now, pseq, p)))
+                pseq += 1
+                next_pose += 0.05
+            for r in self.ids:
+                if now >= next_frame[r] and now < next_pose - 0.01:  # a pose after the frame follows soon
+                    rt = run_t0 + (now - wall0 + offsets[r]) % span
+                    k = int(np.argmin([abs(f.stamp - rt) for f in self.frames]))
+                    f = self.frames[k]
+                    stamp = now + (f.stamp - rt)
+                    msg = msgspec.structs.replace(f, robot_id=r, stamp=stamp, seq=seqs[r])
+                    self.img[r].put(messages.encode(msg), attachment=messages.attachment(seqs[r], r))
+                    self.sent[r].append((seqs[r], time.monotonic()))
+                    seqs[r] += 1
+                    next_frame[r] += 1.0 / self.rate
+            time.sleep(0.002)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.t.join(5)
+        for p in (*self.img.values(), *self.pose.values()):
+            p.undeclare()
+
+
+def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, seconds: float,
+             warm: float = 4.0, threads: int = 0) -> dict:
+    """Start ``n_detectors`` detectors, publish ``n_robots`` at ``rate`` for ``warm + seconds``; measure.
+
+    ``threads``: the backend's compute threads per detector (0 = library default: all cores).
+    """
+    import msgspec
+
+    from detector import service
+    from fleet import bus, keys, messages, procs
+
+    if threads:
+        bconf = dict(conf.detector.backend_conf, threads=threads)
+        conf = msgspec.structs.replace(conf, detector=msgspec.structs.replace(conf.detector, backend_conf=bconf))
+
+    reps: list = []
+    lock = threading.Lock()
+
+    def cb(sample) -> None:
+        try:
+            r = messages.decode(sample.payload.to_bytes(), messages.AnomalyReport)
+        except messages.MessageError:
+            return
+        with lock:
+            reps.append((time.monotonic(), r))
+
+    dets = []
+    for i in range(n_detectors):
+        ready = procs.SPAWN.Event()
+        dets.append(procs.spawn(service.main, conf, f"d{i + 1}", None, name=f"d{i + 1}", ready_event=ready,
+                                service_conf={"handover_s": 0.5}))
+        if not ready.wait(300):
+            raise RuntimeError("detector did not start")
+    with bus.open_session(bus.client_of(conf.bus)) as s:
+        sub = s.declare_subscriber(keys.all_anomalies(conf.site), cb)
+        robots = Robots(s, conf, frames, poses, n_robots, rate)
+        time.sleep(warm)
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        t1 = time.monotonic()
+        robots.close()
+        time.sleep(2.0)
+        sub.undeclare()
+    procs.stop(dets, timeout=20)
+    sent = {(r, q) for r, v in robots.sent.items() for q, w in v if t0 <= w < t1}
+    with lock:
+        got = [r for t, r in reps if (r.robot_id, r.seq) in sent]
+        in_window = [r for t, r in reps if t0 <= t < t1]
+    ok = [r for r in got if r.report.status == "ok"]
+    lat = [r.latency_ms for r in got]
+    pipe = [r.report.timings_ms.get("pipeline_ms", float("nan")) for r in ok]
+    over = [r.latency_ms - r.report.timings_ms["pipeline_ms"] for r in ok if "pipeline_ms" in r.report.timings_ms]
+    tm = [r.report.timings_ms for r in ok if "service_ms" in r.report.timings_ms]
+    in_service = [t["service_ms"] - t["pipeline_ms"] for t in tm]  # decode, pose, store wait, report build
+    transit = [r.latency_ms - r.report.timings_ms["service_ms"] for r in ok if "service_ms" in r.report.timings_ms]
+    return {
+        "offered_fps": len(sent) / (t1 - t0), "reported_fps": len(in_window) / (t1 - t0),
+        "share_reported": len(got) / max(1, len(sent)), "n": len(got), "ok": len(ok),
+        "lat_p50": float(np.percentile(lat, 50)) if lat else float("nan"),
+        "lat_p95": float(np.percentile(lat, 95)) if lat else float("nan"),
+        "pipe_p50": float(np.nanmedian(pipe)) if pipe else float("nan"),
+        "over_p50": float(np.median(over)) if over else float("nan"),
+        "in_service_p50": float(np.median(in_service)) if in_service else float("nan"),
+        "store_wait_p50": float(np.median([t["store_wait_ms"] for t in tm])) if tm else float("nan"),
+        "transit_p50": float(np.median(transit)) if transit else float("nan"),
+        "reasons": sorted({r.report.reason.split(':')[0] for r in got if r.report.status != 'ok'})[:3],
+    }
+
+
+def store_lookup(n: int = 100_000, queries: int = 2000) -> tuple[float, float]:
+    """Median ms of ``KeyframeIndex.query`` and of ``ReferenceStore.answer`` at ``n`` keyframes."""
+    from fleet.geometry import OPTICAL_FROM_BASE_FORWARD, Pose
+    from fleet.messages import ReferenceQuery
+    from store.index import KeyframeIndex
+    from store.serve import ReferenceStore, RefFrame
+
+    rng = np.random.default_rng(0)
+    # a 10 km patrol: keyframes every 0.1 m along a wandering path (the density of a 5 Hz camera at 0.5 m/s)
+    yaw = np.cumsum(rng.normal(0.0, 0.05, n))
+    pos = np.stack([np.cumsum(0.1 * np.cos(yaw)), np.cumsum(0.1 * np.sin(yaw)), np.full(n, 1.2)], 1)
+    from scipy.spatial.transform import Rotation
+
+    rots = Rotation.from_euler("z", yaw[:, None]) * OPTICAL_FROM_BASE_FORWARD
+    poses = [Pose.from_rt(rots[i], pos[i]) for i in range(n)]
+    jpeg = b"\xff\xd8" + bytes(30_000)
+    frames = [RefFrame(f"k{i}", "r1", "front", float(i), p, jpeg) for i, p in enumerate(poses)]
+    conf = fleet_conf("tcp/127.0.0.1:1", 1, "orb")
+    store = ReferenceStore(frames, conf, {"cache": False})
+    idx = KeyframeIndex(poses)
+    qs = [Pose(tuple(poses[i].position + rng.normal(0, 0.2, 3) * [1, 1, 0]), poses[i].orientation)
+          for i in rng.integers(0, n, queries)]
+    t_idx, t_ans = [], []
+    for q in qs:
+        t0 = time.perf_counter()
+        idx.query(q, 1.0, 30.0, 3)
+        t1 = time.perf_counter()
+        store.answer(ReferenceQuery("r1", "front", q, top_k=3))
+        t2 = time.perf_counter()
+        t_idx.append((t1 - t0) * 1e3)
+        t_ans.append((t2 - t1) * 1e3)
+    return statistics.median(t_idx), statistics.median(t_ans)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--backend", default="xfeat-lighterglue")
+    ap.add_argument("--seconds", type=float, default=20.0, help="measurement window per load point")
+    ap.add_argument("--robots", default="2,4,6,8,10", help="robot counts for the sustained-load ramp")
+    ap.add_argument("--quick", action="store_true", help="store lookup only (no fleet)")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(2)
+    rows = []
+    t_idx, t_ans = store_lookup()
+    rows.append(("store lookup, 100 k keyframes: KeyframeIndex.query / ReferenceStore.answer (median)",
+                 f"{t_idx:.3f} ms / {t_ans:.3f} ms", "≤ 1 ms"))
+    if not args.quick:
+        from fleet import bus, procs
+        from fleet.config import BusConf
+        from store import serve
+
+        port = bus.free_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        import os
+
+        cores = os.cpu_count() or 1
+        counts = [int(x) for x in args.robots.split(",")]
+        nmax = max(counts + [12])
+        conf = fleet_conf(ep, nmax, args.backend)
+        clean, query = sim_runs(conf, None)
+        frames, poses = load_query(query)
+        with bus.open_session(bus.zenoh_config(BusConf(mode="router", listen=[ep]))):
+            ready = procs.SPAWN.Event()
+            st = procs.spawn(serve.main, conf, [str(clean)], name="store", ready_event=ready)
+            try:
+                if not ready.wait(900):
+                    raise RuntimeError("store did not start")
+                lat = run_load(conf, frames, poses, 1, 1, 1.0, args.seconds)
+                share = lat["over_p50"] / lat["pipe_p50"] * 100
+                rows.append(("latency frame → report, 1 robot at 1 Hz (p50 / p95)",
+                             f"{lat['lat_p50']:.0f} / {lat['lat_p95']:.0f} ms", ""))
+                rows.append(("pipeline's own time per frame (p50, in the service)", f"{lat['pipe_p50']:.0f} ms", ""))
+                rows.append(("bus + codec + sync + store query (p50 of latency − pipeline)",
+                             f"{lat['over_p50']:.1f} ms = {share:.1f} %", "≤ 2 %"))
+                rows.append(("… of which: bus in + out and mailbox / in the service besides the pipeline "
+                             "(JPEG decode, pose, store wait, report) / of that, store wait after extraction (p50)",
+                             f"{lat['transit_p50']:.1f} / {lat['in_service_p50']:.1f} / "
+                             f"{lat['store_wait_p50']:.1f} ms", ""))
+                sustained = 0
+                ramp = []
+                for n in counts:
+                    r = run_load(conf, frames, poses, n, 1, 1.0, args.seconds)
+                    ramp.append(f"{n}: {r['share_reported'] * 100:.0f} %, p95 {r['lat_p95']:.0f} ms")
+                    print(f"{n} robots: {r}", file=sys.stderr)
+                    if r["share_reported"] >= 0.95 and r["lat_p95"] < 1000:
+                        sustained = n
+                    else:
+                        break
+                rows.append(("robots sustained by one detector at 1 Hz each (≥ 95 % reported, p95 < 1 s)",
+                             f"{sustained}  ({'; '.join(ramp)})", "≥ 8"))
+                n_sat = nmax
+                one = run_load(conf, frames, poses, n_sat, 1, 1.0, args.seconds)
+                two = run_load(conf, frames, poses, n_sat, 2, 1.0, args.seconds, threads=max(1, cores // 2))
+                print(f"one: {one}\ntwo: {two}", file=sys.stderr)
+                rows.append((f"throughput, {n_sat} robots at 1 Hz: one detector (all {cores} cores) → two "
+                             f"detectors ({max(1, cores // 2)} thread(s) each)",
+                             f"{one['reported_fps']:.2f} → {two['reported_fps']:.2f} reports/s "
+                             f"(× {two['reported_fps'] / max(1e-9, one['reported_fps']):.2f})",
+                             "≥ 1.8 where cores allow"))
+            finally:
+                procs.stop([st], timeout=20)
+    import os
+
+    print(f"\nbackend `{args.backend}`, {os.cpu_count()} CPU cores; "
+          f"`python benchmarks/bench_fleet.py --backend {args.backend} --seconds {args.seconds:g}`\n")
+    print("| measure | value | target |\n|---|---|---|")
+    for name, value, target in rows:
+        print(f"| {name} | {value} | {target} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+"""``fleetwatch up``: the whole fleet on one machine — router, store, detector, simulated robots, monitor.
+
+Processes (all children start with ``spawn``: a Zenoh session must never be forked):
+
+- this process: the **router** (a router-mode Zenoh session listening on ``bus.listen``; no ``zenohd``
+  needed) and the console: every anomaly report with regions is printed as it arrives;
+- ``store``: ``store.serve`` with the simulated clean run, written on first start into ``store.root``
+  (``store.record.write_sim_run``), or the runs listed in ``store.runs``;
+- ``detector-d1`` (… ``--detectors N``): ``detector.service``; several share the robots by rendezvous
+  hashing (more can join from other hosts: ``fleetwatch detect-service --id d3``);
+- ``agent-r1``, ``agent-r2``…: one simulated robot per ``[[robots]]`` entry, patrolling the query pass of
+  the simulated site (with injected changes) in a loop — every other robot starts half-way round;
+- ``monitor``: the web page (``monitor.server``) unless ``--no-monitor``.
+
+``--no-robots`` makes this host the hub of a multi-host fleet: router, store, detectors and monitor, with
+real robots (``fleetwatch agent``) and more detectors connecting to ``bus.connect`` from other hosts.
+
+Ctrl-C / SIGTERM: the agents stop first (no new frames), then the detector (finishes its frame), the
+monitor and the store; the router closes last; exit code 0. A child that dies stops the fleet with code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+from fleet.conf import ConfigError
+from fleet.config import FleetConfig
+
+log = logging.getLogger(__name__)
+
+
+def router_conf(conf: FleetConfig) -> FleetConfig:
+    """The config every child uses: ``bus.mode = "router"`` at this process's listen endpoints."""
+    import msgspec
+
+    listen = [e for e in conf.bus.listen if not e.endswith(":0")] or ["tcp/127.0.0.1:7447"]
+    return msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, mode="router", listen=listen))
+
+
+def clean_runs(conf: FleetConfig, sim_site: str, seed: int, duration: float | None, out: TextIO) -> list[Path]:
+    """The store's clean runs: ``store.runs`` if listed (they must exist), else the simulated one."""
+    root = conf.path(conf.store.root)
+    if conf.store.runs:
+        paths = [root / r for r in conf.store.runs]
+        missing = [str(p) for p in paths if not p.is_file()]
+        if missing:
+            raise ConfigError(f"store.runs lists files that do not exist: {missing}")
+        return paths
+    robot = conf.robots[0]
+    tag = "-".join(f"{c.name}{c.intrinsics.width}x{c.intrinsics.height}" for c in robot.cameras)
+    path = root / f"clean-sim-{sim_site}-seed{seed}-{robot.robot_id}-{tag}.mcap"
+    if not path.is_file():
+        from store.record import write_sim_run
+
+        print(f"first start: simulating a clean run of site {sim_site!r} → {path} …", file=out, flush=True)
+        t0 = time.monotonic()
+        tmp = path.with_suffix(".partial.mcap")
+        counts = write_sim_run(tmp, sim_site, seed, robot.robot_id, list(robot.cameras), kind="reference",
+                               pose_rate_hz=robot.pose_rate_hz, duration=duration)
+        tmp.replace(path)
+        print(f"  {counts.frames} frames, {counts.poses} poses in {time.monotonic() - t0:.0f} s", file=out, flush=True)
+    return [path]
+
+
+def format_report(rep: Any) -> str | None:
+    """One console line per report with regions, or a cannot-compare reason; None for a clean frame."""
+    r = rep.report
+    if r.status != "ok":
+        return f"{rep.robot_id}/{rep.camera} #{rep.seq}: cannot compare — {r.reason}"
+    if not r.regions:
+        return None
+    parts = [f"{g.label or g.kind} bbox={list(g.bbox)} score={g.score:.2f}" for g in r.regions]
+    return f"{rep.robot_id}/{rep.camera} #{rep.seq}: {len(r.regions)} anomal{'y' if len(r.regions) == 1 else 'ies'}: " \
+           + "; ".join(parts) + f"  ({rep.latency_ms:.0f} ms)"
+
+
+class _Printer:
+    """Prints reports as they arrive; repeated cannot-compare reasons only once per 100."""
+
+    def __init__(self, out: TextIO) -> None:
+        self.out = out
+        self.lock = threading.Lock()
+        self.reports = 0
+        self.anomalous = 0
+        self.reasons: dict[str, int] = {}
+
+    def __call__(self, sample: Any) -> None:
+        from fleet import messages
+
+        try:
+            rep = messages.decode(sample.payload.to_bytes(), messages.AnomalyReport)
+        except messages.MessageError as e:
+            log.warning("undecodable report on %s: %s", sample.key_expr, e)
+            return
+        line = format_report(rep)
+        with self.lock:
+            self.reports += 1
+            if rep.report.status != "ok":
+                key = rep.report.reason.split(":")[0][:60]
+                n = self.reasons[key] = self.reasons.get(key, 0) + 1
+                if n % 100 != 1:
+                    return
+            elif rep.report.regions:
+                self.anomalous += 1
+            if line:
+                print(line, file=self.out, flush=True)
+
+
+def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = None, monitor: bool = True,
+         sim_site: str = "demo", seed: int = 0, clean_duration: float | None = None, out: TextIO = sys.stdout,
+         startup_timeout: float = 600.0, robots: bool = True, detectors: int = 1) -> int:
+    """Run the local fleet until ``stop_event``, ``duration`` seconds, or a child's death (→ 1)."""
+    import importlib.util
+
+    from fleet import bus, keys, procs
+
+    if not conf.robots:
+        raise ConfigError("fleetwatch up needs at least one [[robots]] entry in the config")
+    if detectors < 1:
+        raise ConfigError(f"--detectors {detectors}: expected at least 1")
+    conf = router_conf(conf)
+    stop_event = stop_event or threading.Event()
+    runs = clean_runs(conf, sim_site, seed, clean_duration, out)
+    # the router only listens: ``bus.connect`` is where the *clients* (children, other hosts) join it
+    with bus.open_session(bus.zenoh_config(conf.bus, connect=[])) as router:
+        print(f"router listening on {', '.join(conf.bus.listen)} (site {conf.site!r})", file=out, flush=True)
+        printer = _Printer(out)
+        sub = router.declare_subscriber(keys.all_anomalies(conf.site), printer)
+        children: list[tuple[Any, Any]] = []
+        reason = "stopped"
+        try:
+            from store import serve
+
+            ready = procs.SPAWN.Event()
+            children.append(procs.spawn(serve.main, conf, [str(p) for p in runs], name="store", ready_event=ready))
+            print(f"store: loading the clean run, extracting reference features ({conf.detector.backend}) and "
+                  "self-calibrating Δ — cached beside the run, so only the first start is slow …", file=out, flush=True)
+            reason = _wait_ready(ready, children, stop_event, startup_timeout, "store")
+            if reason == "ready":
+                print("store: ready", file=out, flush=True)
+            if reason == "ready":
+                from detector import service
+
+                for i in range(detectors):  # several share the robots (rendezvous hashing, hand-over)
+                    ready = procs.SPAWN.Event()
+                    did = f"d{i + 1}"
+                    children.append(procs.spawn(service.main, conf, did, None, name=f"detector-{did}",
+                                                ready_event=ready))
+                    reason = _wait_ready(ready, children, stop_event, startup_timeout, f"detector {did}")
+                    if reason != "ready":
+                        break
+                    print(f"detector {did}: up", file=out, flush=True)
+            if reason == "ready" and monitor:
+                if importlib.util.find_spec("monitor.server") is None:
+                    print("monitor: not installed in this build; skipping", file=out, flush=True)
+                else:
+                    from monitor import server
+
+                    ready = procs.SPAWN.Event()
+                    children.append(procs.spawn(server.main, conf, name="monitor", ready=ready))
+                    reason = _wait_ready(ready, children, stop_event, 60.0, "monitor")
+                    if reason == "ready":
+                        print(f"monitor: http://{conf.monitor.host}:{conf.monitor.port}/", file=out, flush=True)
+            if reason == "ready" and not robots:
+                print("no simulated robots (--no-robots): robots join at "
+                      f"{', '.join(conf.bus.connect or conf.bus.listen)}; Ctrl-C stops", file=out, flush=True)
+                reason = procs.wait(stop_event, duration, alive=[p for p, _ in children])
+            elif reason == "ready":
+                from agents import agent
+
+                for i, r in enumerate(conf.robots):  # every other robot starts half-way round the loop
+                    path = "main" if i % 2 == 0 else "second"
+                    children.append(procs.spawn(agent.main, conf, r.robot_id,
+                                                f"sim:{sim_site}:seed={seed}:kind=query:path={path}",
+                                                name=f"agent-{r.robot_id}", agent_conf={"loop": True}))
+                print(f"robots: {', '.join(r.robot_id for r in conf.robots)} patrolling sim site {sim_site!r}; "
+                      "anomalies appear below (Ctrl-C stops)", file=out, flush=True)
+                reason = procs.wait(stop_event, duration, alive=[p for p, _ in children])
+        finally:
+            # agents first (no new frames), then the detector (finishes its frame), monitor, store
+            def group(pe: tuple[Any, Any]) -> int:
+                name = pe[0].name
+                return 0 if name.startswith("agent") else 1 if name.startswith("detector") else 2
+
+            order = sorted(children, key=group)
+            codes = []
+            for g in (0, 1, 2):  # each group stops (and is waited for) before the next is told to
+                codes += procs.stop([pe for pe in order if group(pe) == g], timeout=15.0)
+            sub.undeclare()
+        print(f"stopped ({reason}): {printer.reports} reports, {printer.anomalous} with anomalies; "
+              f"children exited {dict(zip([p.name for p, _ in order], codes, strict=True))}", file=out, flush=True)
+    return 0 if reason in ("stopped", "duration") else 1
+
+
+def _wait_ready(ready: Any, children: list, stop_event: Any, timeout: float, what: str) -> str:
+    end = time.monotonic() + timeout
+    while not ready.wait(0.2):
+        if stop_event.is_set():
+            return "stopped"
+        for p, _ in children:
+            if not p.is_alive():
+                return f"{p.name} exited with code {p.exitcode} during start-up"
+        if time.monotonic() > end:
+            return f"{what} not ready after {timeout:.0f} s"
+    return "ready"
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="fleet.toml", help="fleet.toml (default: %(default)s)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--no-monitor", action="store_true", help="do not start the web monitor")
+    parser.add_argument("--sim-site", default="demo", help="simulated site the robots patrol (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="simulated site's seed (default: %(default)s)")
+    parser.add_argument("--detectors", type=int, default=1, metavar="N",
+                        help="detector processes sharing the robots (default: %(default)s)")
+    parser.add_argument("--no-robots", action="store_true",
+                        help="no simulated robots: be the hub (router, store, detectors, monitor) that real "
+                             "robots on other hosts connect to")
+
+
+def run(args: argparse.Namespace) -> int:
+    from fleet import config
+    from fleet.procs import stop_on_signals
+
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration {args.duration!r}: expected a positive number of seconds")
+    conf = config.load(args.config)
+    with stop_on_signals() as stop:
+        return main(conf, stop, duration=args.duration, monitor=not args.no_monitor, sim_site=args.sim_site,
+                    seed=args.seed, robots=not args.no_robots, detectors=args.detectors)

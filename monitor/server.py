@@ -1,0 +1,768 @@
+"""``fleetwatch monitor``: subscribe to every robot's reports, poses, liveliness and stats; serve the page.
+
+One process: Zenoh callbacks hand payloads to a bounded queue (callbacks stay fast; a flood drops and
+counts instead of growing memory), one ingest thread turns reports into incidents in SQLite, a ticker
+pushes batched pose updates, and a ``ThreadingHTTPServer`` serves the JSON API, the Server-Sent-Events
+stream and the static page (``monitor/static``). The API is documented in ``docs/monitor-api.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from datetime import datetime
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+
+from fleet.conf import ConfigError, merge_conf
+from monitor import incidents as inc_mod
+from monitor.db import ACTIONS, KINDS, STATES, Conflict, Database, DatabaseError, NotFound
+
+log = logging.getLogger(__name__)
+
+STATIC = Path(__file__).parent / "static"
+
+default_conf: dict[str, Any] = {
+    "host": "127.0.0.1",  # [monitor] host: loopback unless you mean to expose the page
+    "port": 8765,  # [monitor] port
+    "database": "monitor.sqlite",  # [monitor] database (relative to fleet.toml)
+    **inc_mod.default_conf,  # merge_radius_m ([monitor]), ranges, triangulation limits, thumbnails
+    "ingest_queue": 512,  # reports waiting for the ingest thread; beyond this they are dropped and counted
+    "trajectory_points": 600,  # per robot, in memory (the map's recent trajectory)
+    "trajectory_step_m": 0.2,  # a trajectory point every this many metres (or every 5 s)
+    "pose_push_hz": 4.0,  # batched pose updates on the event stream
+    "sse_queue": 2000,  # events buffered per page; a page that falls further behind is disconnected
+    "sse_heartbeat_s": 15.0,  # comment lines keep proxies from closing an idle stream
+    "sse_max_clients": 64,
+}
+
+_CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+                  ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png",
+                  ".ico": "image/x-icon"}
+
+
+class MonitorError(RuntimeError):
+    """The monitor cannot start (bus unreachable, port taken); the message says what to do."""
+
+
+# ------------------------------------------------------------------------------------------ live state
+class Broker:
+    """Fan-out of events to the pages connected to ``/api/events`` (bounded queue per page)."""
+
+    def __init__(self, maxsize: int, max_clients: int):
+        self._clients: list[queue.Queue] = []
+        self._lock = threading.Lock()
+        self.maxsize = maxsize
+        self.max_clients = max_clients
+
+    def subscribe(self) -> queue.Queue | None:
+        with self._lock:
+            if len(self._clients) >= self.max_clients:
+                return None
+            q: queue.Queue = queue.Queue(self.maxsize)
+            self._clients.append(q)
+            return q
+
+    def unsubscribe(self, q: queue.Queue) -> None:
+        with self._lock:
+            if q in self._clients:
+                self._clients.remove(q)
+
+    def publish(self, event: str, data: Any) -> None:
+        text = f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
+        with self._lock:
+            clients = list(self._clients)
+        for q in clients:
+            try:
+                q.put_nowait(text)
+            except queue.Full:
+                log.warning("an event-stream client fell %d events behind; disconnecting it", self.maxsize)
+                self.unsubscribe(q)  # its handler sees this and closes the stream; the page reconnects
+
+    @property
+    def n_clients(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    def is_subscribed(self, q: queue.Queue) -> bool:
+        with self._lock:
+            return q in self._clients
+
+
+def _yaw(orientation: tuple[float, float, float, float]) -> float:
+    """Heading of the base x axis in the map (radians), from a quaternion xyzw."""
+    x, y, z, w = orientation
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class RobotState:
+    """What the page shows about one robot; bounded (the trajectory is a fixed-length deque)."""
+
+    def __init__(self, robot_id: str, cameras: list[str], traj_points: int):
+        self.robot_id = robot_id
+        self.configured = bool(cameras)
+        self.cameras = list(cameras)
+        self.status = "unknown"  # alive | lost | unknown (never seen a liveliness token)
+        self.alive_since: float | None = None
+        self.lost_at: float | None = None
+        self.pose: dict[str, float] | None = None
+        self.trajectory: collections.deque = collections.deque(maxlen=traj_points)
+        self.last_traj_t = 0.0
+        self.traj_total = 0  # points ever appended; the ticker sends the ones pages have not seen
+        self.traj_sent = 0
+        self.poses: collections.deque = collections.deque(maxlen=400)  # StampedPose, for locating reports
+        self.stats: dict[str, Any] | None = None
+        self.last_report_at: float | None = None
+        self.counts = {"reports": 0, "cannot_compare": 0, "malformed": 0, "last_reason": "", "sightings": 0}
+
+    def to_dict(self, trajectory: bool = False) -> dict[str, Any]:
+        d = {"robot_id": self.robot_id, "configured": self.configured, "cameras": self.cameras,
+             "status": self.status, "alive_since": self.alive_since, "lost_at": self.lost_at, "pose": self.pose,
+             "stats": self.stats, "last_report_at": self.last_report_at, "counts": dict(self.counts)}
+        if trajectory:
+            d["trajectory"] = [list(p) for p in self.trajectory]
+        return d
+
+
+class Monitor:
+    """The monitor's state and behaviour, independent of the bus and HTTP plumbing (testable alone)."""
+
+    def __init__(self, db: Database, conf: dict[str, Any], robots: dict[str, list[str]] | None = None,
+                 site: str = "", cameras: dict[tuple[str, str], tuple[Any, Any]] | None = None):
+        self.db = db
+        self.site = site
+        # (robot, camera) -> (CameraModel, extrinsics base→camera) from fleet.toml: locates reports that
+        # carry no camera pose, from the robot's own pose stream
+        self.cameras = dict(cameras or {})
+        self.conf = conf
+        self.builder = inc_mod.IncidentBuilder(db, conf)
+        self.broker = Broker(int(conf["sse_queue"]), int(conf["sse_max_clients"]))
+        self.lock = threading.Lock()
+        self.robots: dict[str, RobotState] = {}
+        for rid, cams in (robots or {}).items():
+            self.robots[rid] = RobotState(rid, cams, int(conf["trajectory_points"]))
+        for rid, c in db.robot_counts().items():
+            self._robot(rid).counts.update(c)
+        self.counters = {"reports": 0, "sightings": 0, "cannot_compare": 0, "malformed": 0, "dropped": 0,
+                         "errors": 0}
+        self.started_at = time.time()
+        self._queue: queue.Queue = queue.Queue(int(conf["ingest_queue"]))
+        self._stop = threading.Event()
+        self._dirty_poses: set[str] = set()
+        self._dirty_robots: set[str] = set()
+        self._threads: list[threading.Thread] = []
+        self._last_warn: dict[str, float] = {}
+
+    # -------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        for name, target in (("monitor-ingest", self._ingest_loop), ("monitor-ticker", self._ticker_loop)):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self) -> None:
+        self._stop.set()
+        try:
+            self._queue.put_nowait(None)
+        except queue.Full:
+            pass
+        for t in self._threads:
+            t.join(timeout=5)
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def _robot(self, robot_id: str) -> RobotState:
+        r = self.robots.get(robot_id)
+        if r is None:
+            r = self.robots[robot_id] = RobotState(robot_id, [], int(self.conf["trajectory_points"]))
+        return r
+
+    def _warn(self, what: str, msg: str, *args: Any) -> None:
+        """Log a warning at most every 5 s per kind of problem (a bad publisher must not flood the log)."""
+        now = time.monotonic()
+        if now - self._last_warn.get(what, -1e9) >= 5.0:
+            self._last_warn[what] = now
+            log.warning(msg, *args)
+
+    # -------------------------------------------------------------- bus callbacks (fast; never raise)
+    def on_anomaly(self, key: str, payload: bytes) -> None:
+        try:
+            self._queue.put_nowait((key, payload, time.time()))
+        except queue.Full:
+            with self.lock:
+                self.counters["dropped"] += 1
+            self._warn("dropped", "ingest queue full (%d): dropping anomaly reports", self._queue.maxsize)
+
+    def on_pose(self, key: str, payload: bytes) -> None:
+        from fleet.geometry import StampedPose
+        from fleet.messages import MessageError, PoseMsg, decode
+
+        try:
+            msg = decode(payload, PoseMsg)
+            p = msg.pose
+            pose = {"x": float(p.position[0]), "y": float(p.position[1]), "z": float(p.position[2]),
+                    "yaw": _yaw(p.orientation), "stamp": float(msg.stamp)}
+            if not all(math.isfinite(v) for v in pose.values()):
+                raise MessageError(f"pose with a non-finite value: {p}")
+        except Exception as e:  # noqa: BLE001 — MessageError or worse: a bad message never kills a callback
+            self._malformed(key, "pose", e)
+            return
+        with self.lock:
+            r = self._robot(msg.robot_id)
+            r.pose = pose
+            if not r.poses or msg.stamp > r.poses[-1].stamp:
+                r.poses.append(StampedPose(float(msg.stamp), p))
+            last = r.trajectory[-1] if r.trajectory else None
+            now = time.monotonic()
+            if (last is None or math.hypot(pose["x"] - last[0], pose["y"] - last[1]) >= self.conf["trajectory_step_m"]
+                    or now - r.last_traj_t >= 5.0):
+                r.trajectory.append((round(pose["x"], 3), round(pose["y"], 3)))
+                r.traj_total += 1
+                r.last_traj_t = now
+            self._dirty_poses.add(msg.robot_id)
+
+    def on_stats(self, key: str, payload: bytes) -> None:
+        from fleet.messages import Stats, decode
+
+        try:
+            msg = decode(payload, Stats)
+        except Exception as e:  # noqa: BLE001
+            self._malformed(key, "stats", e)
+            return
+        with self.lock:
+            r = self._robot(msg.robot_id)
+            r.stats = {"detector_id": msg.detector_id, "stamp": msg.stamp, "fps": msg.fps,
+                       "latency_ms_p50": msg.latency_ms_p50, "latency_ms_p95": msg.latency_ms_p95,
+                       "frames": msg.frames, "reports": msg.reports, "drops": msg.drops, "errors": msg.errors,
+                       "cannot_compare": msg.cannot_compare, "deltas": dict(msg.deltas),
+                       "received_at": time.time()}
+            for cam in msg.deltas:
+                if cam not in r.cameras:
+                    r.cameras.append(cam)
+            self._dirty_robots.add(msg.robot_id)
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        from fleet import keys
+
+        try:
+            rid = keys.parse(key).robot_id
+        except ValueError as e:
+            self._warn("alive-key", "ignoring liveliness token on an unexpected key: %s", e)
+            return
+        now = time.time()
+        with self.lock:
+            r = self._robot(rid)
+            if alive:
+                r.status, r.alive_since, r.lost_at = "alive", now, None
+            else:
+                r.status, r.lost_at = "lost", now
+            d = r.to_dict()
+        log.info("robot %s is %s", rid, d["status"])
+        self.broker.publish("robot", d)
+
+    def _malformed(self, key: str, what: str, err: Exception) -> None:
+        from fleet import keys
+
+        try:
+            rid = keys.parse(key).robot_id
+        except ValueError:
+            rid = "?"
+        self._warn(f"malformed-{what}", "malformed %s message on %s: %s", what, key, err)
+        with self.lock:
+            self.counters["malformed"] += 1
+            self._robot(rid).counts["malformed"] += 1
+            self._dirty_robots.add(rid)
+        try:
+            self.db.bump_counts(rid, malformed=1)
+        except Exception:  # noqa: BLE001 — counting must not raise into a callback
+            log.exception("cannot count a malformed message")
+
+    # -------------------------------------------------------------- ingest thread
+    def _ingest_loop(self) -> None:
+        while not self._stop.is_set():
+            item = self._queue.get()
+            if item is None:
+                break
+            key, payload, received = item
+            try:
+                self.ingest(key, payload, received)
+            except Exception:  # noqa: BLE001 — one bad report never stops the monitor
+                with self.lock:
+                    self.counters["errors"] += 1
+                log.exception("failed to ingest a report from %s", key)
+
+    def ingest(self, key: str, payload: bytes, received_at: float | None = None) -> list[dict[str, Any]]:
+        """Decode one ``AnomalyReport`` payload and merge its regions; returns the incident events sent."""
+        from fleet.messages import AnomalyReport, MessageError, decode
+
+        try:
+            msg = decode(payload, AnomalyReport)
+        except MessageError as e:
+            self._malformed(key, "anomalies", e)
+            return []
+        rid = msg.robot_id
+        rep = msg.report
+        cannot = rep.status == "cannot_compare"
+        if not cannot and rep.regions and (msg.camera_pose is None or msg.intrinsics is None):
+            msg = self._locate(msg)
+        try:
+            events = [] if cannot or not rep.regions else self.builder.add_report(msg, received_at)
+        except inc_mod.ReportError as e:
+            self._malformed(key, "anomalies", e)
+            return []
+        self.db.bump_counts(rid, reports=1, cannot_compare=int(cannot), reason=rep.reason if cannot else None)
+        with self.lock:
+            r = self._robot(rid)
+            if msg.camera not in r.cameras:
+                r.cameras.append(msg.camera)
+            r.counts["reports"] += 1
+            r.counts["sightings"] += len(events)
+            r.last_report_at = time.time()
+            if cannot:
+                r.counts["cannot_compare"] += 1
+                r.counts["last_reason"] = rep.reason
+            self.counters["reports"] += 1
+            self.counters["cannot_compare"] += int(cannot)
+            self.counters["sightings"] += len(events)
+            self._dirty_robots.add(rid)
+        for e in events:
+            self.broker.publish("incident", {**e["incident"], "sighting": e["sighting"]})
+        return events
+
+    def _locate(self, msg):
+        """Fill a report's missing camera pose / intrinsics from fleet.toml and the robot's pose stream."""
+        import msgspec
+
+        from fleet.geometry import interpolate
+
+        cam = self.cameras.get((msg.robot_id, msg.camera))
+        if cam is None:
+            return msg
+        model, extrinsics = cam
+        changes: dict[str, Any] = {}
+        if msg.intrinsics is None:
+            changes["intrinsics"] = model
+        if msg.camera_pose is None:
+            with self.lock:
+                r = self.robots.get(msg.robot_id)
+                buf = list(r.poses) if r else []
+            base = interpolate(buf, msg.stamp, max_gap=1.0)
+            if base is None:
+                return msg  # no pose around the frame's stamp: the report stays unlocated
+            changes["camera_pose"] = base.compose(extrinsics)
+        return msgspec.structs.replace(msg, **changes)
+
+    # -------------------------------------------------------------- ticker
+    def _ticker_loop(self) -> None:
+        period = 1.0 / max(0.1, float(self.conf["pose_push_hz"]))
+        last_beat = time.monotonic()
+        while not self._stop.wait(period):
+            with self.lock:
+                poses = {}
+                for rid in self._dirty_poses:
+                    r = self.robots[rid]
+                    new = min(r.traj_total - r.traj_sent, len(r.trajectory))
+                    poses[rid] = {**r.pose, "trail": [list(p) for p in list(r.trajectory)[len(r.trajectory) - new:]]}
+                    r.traj_sent = r.traj_total
+                robots = [self.robots[rid].to_dict() for rid in self._dirty_robots]
+                self._dirty_poses.clear()
+                self._dirty_robots.clear()
+            if poses:
+                self.broker.publish("poses", poses)
+            for d in robots:
+                self.broker.publish("robot", d)
+            if time.monotonic() - last_beat >= 5.0:
+                last_beat = time.monotonic()
+                self.broker.publish("status", self.status())
+
+    # -------------------------------------------------------------- reads for the API
+    def robots_list(self) -> list[dict[str, Any]]:
+        with self.lock:
+            return [self.robots[k].to_dict(trajectory=True) for k in sorted(self.robots)]
+
+    def status(self) -> dict[str, Any]:
+        with self.lock:
+            counters = dict(self.counters)
+        return {"site": self.site, "counters": counters, "incidents": self.db.count_incidents(),
+                "database": self.db.path,
+                "started_at": self.started_at, "now": time.time(), "queue": self._queue.qsize(),
+                "clients": self.broker.n_clients}
+
+
+# ------------------------------------------------------------------------------------------ HTTP
+class ApiError(Exception):
+    def __init__(self, status: HTTPStatus, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+def _parse_time(name: str, value: str) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        pass
+    try:
+        dt = datetime.fromisoformat(value.replace("Z", "+00:00"))
+    except ValueError:
+        raise ApiError(HTTPStatus.BAD_REQUEST,
+                       f"{name}={value!r} is neither seconds since the epoch nor an ISO 8601 time") from None
+    if dt.tzinfo is None:
+        dt = dt.astimezone()
+    return dt.timestamp()
+
+
+def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
+    """The request handler class bound to one ``Monitor``."""
+
+    class Handler(BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+        server_version = "fleetwatch-monitor"
+
+        def log_message(self, fmt: str, *args: Any) -> None:  # route http.server's chatter to logging
+            log.debug("%s %s", self.address_string(), fmt % args)
+
+        # ---------------------------------------------------------- responses
+        def _send(self, status: int, body: bytes, ctype: str, cache: str = "no-cache") -> None:
+            self.send_response(status)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", cache)
+            self.end_headers()
+            if self.command != "HEAD":
+                self.wfile.write(body)
+
+        def _json(self, obj: Any, status: int = 200) -> None:
+            self._send(status, json.dumps(obj, separators=(",", ":")).encode(), "application/json")
+
+        def _error(self, status: HTTPStatus, message: str) -> None:
+            self._json({"error": message, "status": int(status)}, int(status))
+
+        def _dispatch(self, method: str) -> None:
+            try:
+                url = urlsplit(self.path)
+                parts = [p for p in url.path.split("/") if p]
+                q = {k: v[-1] for k, v in parse_qs(url.query, keep_blank_values=True).items()}
+                if method == "GET":
+                    self._get(parts, q)
+                else:
+                    self._post(parts)
+            except ApiError as e:
+                self._error(e.status, str(e))
+            except NotFound as e:
+                self._error(HTTPStatus.NOT_FOUND, str(e))
+            except Conflict as e:
+                self._error(HTTPStatus.CONFLICT, str(e))
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+            except Exception as e:  # noqa: BLE001 — a request never takes the server down
+                log.exception("error serving %s %s", method, self.path)
+                try:
+                    self._error(HTTPStatus.INTERNAL_SERVER_ERROR, f"internal error: {e}")
+                except OSError:
+                    pass
+
+        def do_GET(self) -> None:  # noqa: N802 — http.server's naming
+            self._dispatch("GET")
+
+        def do_HEAD(self) -> None:  # noqa: N802
+            self._dispatch("GET")
+
+        def do_POST(self) -> None:  # noqa: N802
+            self._dispatch("POST")
+
+        # ---------------------------------------------------------- routes
+        def _get(self, parts: list[str], q: dict[str, str]) -> None:
+            if not parts:
+                return self._static("index.html")
+            if parts[0] == "static" and len(parts) == 2:
+                return self._static(parts[1])
+            if parts[0] != "api":
+                raise ApiError(HTTPStatus.NOT_FOUND, f"no page {self.path!r}")
+            rest = parts[1:]
+            if rest == ["incidents"]:
+                return self._json({"incidents": mon.db.incidents(**self._filters(q))})
+            if len(rest) == 2 and rest[0] == "incidents":
+                iid = self._id(rest[1], "incident")
+                d = mon.db.incident(iid)
+                d["sightings"] = mon.db.sightings(iid)
+                d["actions"] = mon.db.actions(iid)
+                return self._json(d)
+            if rest == ["robots"]:
+                return self._json({"robots": mon.robots_list()})
+            if rest == ["status"]:
+                return self._json(mon.status())
+            if rest == ["events"]:
+                if self.command == "HEAD":
+                    raise ApiError(HTTPStatus.METHOD_NOT_ALLOWED, "the event stream needs GET")
+                return self._events()
+            if len(rest) == 3 and rest[0] == "sightings" and rest[2].endswith(".jpg"):
+                sid = self._id(rest[1], "sighting")
+                body = mon.db.image(sid, rest[2][:-4])
+                return self._send(200, body, "image/jpeg", cache="max-age=86400, immutable")
+            if len(rest) == 3 and rest[0] == "incidents":
+                raise ApiError(HTTPStatus.METHOD_NOT_ALLOWED, f"use POST for /api/incidents/{rest[1]}/{rest[2]}")
+            raise ApiError(HTTPStatus.NOT_FOUND, f"no API endpoint {self.path!r}")
+
+        def _post(self, parts: list[str]) -> None:
+            length = int(self.headers.get("Content-Length") or 0)
+            if length > 65536:
+                raise ApiError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "request body over 64 KiB")
+            raw = self.rfile.read(length) if length else b""
+            if len(parts) == 4 and parts[:2] == ["api", "incidents"]:
+                iid = self._id(parts[2], "incident")
+                action = parts[3]
+                if action not in ACTIONS:
+                    raise ApiError(HTTPStatus.BAD_REQUEST,
+                                   f"unknown action {action!r} (valid: {', '.join(ACTIONS)})")
+                body: dict[str, Any] = {}
+                if raw.strip():
+                    try:
+                        body = json.loads(raw)
+                    except ValueError as e:
+                        raise ApiError(HTTPStatus.BAD_REQUEST, f"request body is not JSON: {e}") from None
+                    if not isinstance(body, dict):
+                        raise ApiError(HTTPStatus.BAD_REQUEST, "request body must be a JSON object")
+                operator, note = body.get("operator", ""), body.get("note", "")
+                if not isinstance(operator, str) or not isinstance(note, str):
+                    raise ApiError(HTTPStatus.BAD_REQUEST, "operator and note must be strings")
+                d = mon.db.apply_action(iid, action, operator[:200], note[:2000])
+                log.info("incident %d: %s by %s", iid, action, operator or "(anonymous)")
+                mon.broker.publish("incident", d)
+                return self._json(d)
+            raise ApiError(HTTPStatus.NOT_FOUND, f"no API endpoint {self.path!r} for POST")
+
+        @staticmethod
+        def _id(text: str, what: str) -> int:
+            if not text.isdigit():
+                raise ApiError(HTTPStatus.NOT_FOUND, f"no {what} {text!r} (ids are positive integers)")
+            return int(text)
+
+        @staticmethod
+        def _filters(q: dict[str, str]) -> dict[str, Any]:
+            known = {"state", "robot", "kind", "camera", "since", "until", "limit"}
+            unknown = set(q) - known
+            if unknown:
+                raise ApiError(HTTPStatus.BAD_REQUEST,
+                               f"unknown filter(s) {sorted(unknown)} (valid: {', '.join(sorted(known))})")
+            f: dict[str, Any] = {k: q.get(k) or None for k in ("state", "robot", "kind", "camera")}
+            if f["state"] and f["state"] not in STATES:
+                raise ApiError(HTTPStatus.BAD_REQUEST, f"state={f['state']!r} (valid: {', '.join(STATES)})")
+            if f["kind"] and f["kind"] not in KINDS:
+                raise ApiError(HTTPStatus.BAD_REQUEST, f"kind={f['kind']!r} (valid: {', '.join(KINDS)})")
+            cam = f.pop("camera")
+            f["camera"] = cam.split("/", 1)[1] if cam and "/" in cam else cam
+            if cam and "/" in cam and not f["robot"]:
+                f["robot"] = cam.split("/", 1)[0]
+            for k in ("since", "until"):
+                f[k] = _parse_time(k, q[k]) if q.get(k) else None
+            if q.get("limit"):
+                if not q["limit"].isdigit() or not 1 <= int(q["limit"]) <= 1000:
+                    raise ApiError(HTTPStatus.BAD_REQUEST, f"limit={q['limit']!r}; expected 1..1000")
+                f["limit"] = int(q["limit"])
+            return f
+
+        def _static(self, name: str) -> None:
+            path = STATIC / name
+            if "/" in name or name.startswith(".") or not path.is_file():
+                raise ApiError(HTTPStatus.NOT_FOUND, f"no file {name!r}")
+            self._send(200, path.read_bytes(), _CONTENT_TYPES.get(path.suffix, "application/octet-stream"))
+
+        def _events(self) -> None:
+            qu = mon.broker.subscribe()
+            if qu is None:
+                raise ApiError(HTTPStatus.SERVICE_UNAVAILABLE, "too many event-stream clients")
+            try:
+                self.send_response(200)
+                self.send_header("Content-Type", "text/event-stream")
+                self.send_header("Cache-Control", "no-cache")
+                self.send_header("Connection", "close")
+                self.send_header("X-Accel-Buffering", "no")
+                self.end_headers()
+                self.close_connection = True
+                self.wfile.write(b"retry: 2000\n\n")
+                self.wfile.write(f"event: hello\ndata: {json.dumps(mon.status())}\n\n".encode())
+                self.wfile.flush()
+                beat = float(mon.conf["sse_heartbeat_s"])
+                last = time.monotonic()
+                while not mon.stopping and mon.broker.is_subscribed(qu):
+                    try:
+                        item = qu.get(timeout=0.5)
+                    except queue.Empty:
+                        if time.monotonic() - last >= beat:
+                            self.wfile.write(b": keep-alive\n\n")
+                            self.wfile.flush()
+                            last = time.monotonic()
+                        continue
+                    chunks = [item]
+                    while len(chunks) < 64:  # write what is queued in one go
+                        try:
+                            chunks.append(qu.get_nowait())
+                        except queue.Empty:
+                            break
+                    self.wfile.write(b"".join(chunks))
+                    self.wfile.flush()
+                    last = time.monotonic()
+            except (BrokenPipeError, ConnectionResetError, OSError):
+                pass
+            finally:
+                mon.broker.unsubscribe(qu)
+
+    return Handler
+
+
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+
+
+# ------------------------------------------------------------------------------------------ main
+def monitor_conf(conf, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The merged settings: ``default_conf`` ← ``[monitor]`` of ``fleet.toml`` ← ``overrides``."""
+    m = conf.monitor
+    section = {"host": m.host, "port": m.port, "database": str(conf.path(m.database)),
+               "merge_radius_m": m.merge_radius_m}
+    merged = merge_conf(default_conf, section, "[monitor]")
+    # the free-form ``[monitor.settings]`` table tunes the rest of default_conf
+    merged = merge_conf(merged, m.settings, "[monitor.settings]")
+    merged = merge_conf(merged, overrides, "[monitor]")
+    if not merged["merge_radius_m"] > 0:
+        raise ConfigError(f"[monitor] merge_radius_m = {merged['merge_radius_m']!r}; expected a positive number")
+    return merged
+
+
+def _session_config(conf):
+    """Join the fleet's bus: as a client of its router(s), or as a peer that connects to the listed peers."""
+    from fleet import bus
+
+    b = conf.bus
+    if b.mode == "router":
+        return bus.client_of(b)
+    if b.mode == "client":
+        return bus.zenoh_config(b)
+    return bus.zenoh_config(b, listen=["tcp/127.0.0.1:0"], connect=list(b.connect) or list(b.listen))
+
+
+def main(conf, stop_event=None, ready=None, overrides: dict[str, Any] | None = None) -> None:
+    """Run the monitor until ``stop_event`` is set (or SIGINT/SIGTERM when run in the main thread).
+
+    ``conf`` is a ``FleetConfig``; ``ready`` (anything with ``.set()``) is set once the page is served and
+    the subscribers are declared. Raises ``DatabaseError`` / ``MonitorError`` when it cannot start.
+    """
+    import zenoh
+
+    from fleet import keys
+
+    mconf = monitor_conf(conf, overrides)
+    log.info("monitor settings: %s", json.dumps(mconf, sort_keys=True))
+    stop = stop_event if stop_event is not None else threading.Event()
+    if stop_event is None and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+
+    db = Database.open(mconf["database"])
+    try:
+        robots = {r.robot_id: [c.name for c in r.cameras] for r in conf.robots}
+        cameras = {(r.robot_id, c.name): (c.intrinsics, c.extrinsics) for r in conf.robots for c in r.cameras}
+        mon = Monitor(db, mconf, robots, conf.site, cameras)
+        try:
+            httpd = _Server((mconf["host"], int(mconf["port"])), make_handler(mon))
+        except OSError as e:
+            raise MonitorError(f"cannot serve on {mconf['host']}:{mconf['port']} ({e.strerror}); is another "
+                               "monitor running? choose another --port") from e
+        try:
+            zconf = _session_config(conf)
+            try:
+                session = zenoh.open(zconf)
+            except Exception as e:  # zenoh raises ZError; its type is not exported stably
+                raise MonitorError(f"cannot join the bus ({e}); is the router ({conf.bus.listen or conf.bus.connect})"
+                                   " running (`fleetwatch up` starts one)?") from e
+            with session:
+                mon.start()
+                site = conf.site
+
+                def cb(fn):
+                    def inner(sample):
+                        try:
+                            fn(str(sample.key_expr), sample.payload.to_bytes())
+                        except Exception:  # noqa: BLE001
+                            log.exception("callback error on %s", sample.key_expr)
+                    return inner
+
+                def alive_cb(sample):
+                    try:
+                        mon.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                    except Exception:  # noqa: BLE001
+                        log.exception("liveliness callback error on %s", sample.key_expr)
+
+                subs = [
+                    session.declare_subscriber(keys.all_anomalies(site), cb(mon.on_anomaly)),
+                    session.declare_subscriber(keys.all_poses(site), cb(mon.on_pose)),
+                    session.declare_subscriber(keys.all_stats(site), cb(mon.on_stats)),
+                    session.liveliness().declare_subscriber(keys.all_robots_alive(site), alive_cb, history=True),
+                ]
+                http_thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
+                                               name="monitor-http", daemon=True)
+                http_thread.start()
+                log.info("monitor at http://%s:%d/ (database %s, site %s)", mconf["host"], mconf["port"],
+                         mconf["database"], site)
+                if ready is not None:
+                    ready.set()
+                try:
+                    while not stop.wait(0.5):
+                        pass
+                finally:
+                    for s in subs:
+                        try:
+                            s.undeclare()
+                        except Exception:  # noqa: BLE001
+                            pass
+                    mon.stop()
+                    httpd.shutdown()
+                    http_thread.join(timeout=5)
+        finally:
+            httpd.server_close()
+    finally:
+        db.close()
+    log.info("monitor stopped")
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
+    parser.add_argument("--host", help="address to serve on (default: [monitor] host)")
+    parser.add_argument("--port", type=int, help="port to serve on (default: [monitor] port)")
+    parser.add_argument("--db", help="SQLite database file (default: [monitor] database)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import msgspec
+
+    from fleet import config
+
+    conf = config.load(args.config)
+    m = conf.monitor
+    if args.port is not None and not 0 < args.port < 65536:
+        raise ConfigError(f"--port {args.port}; expected 1..65535")
+    m = msgspec.structs.replace(
+        m, host=args.host or m.host, port=args.port if args.port is not None else m.port,
+        database=str(Path(args.db).resolve()) if args.db else m.database)
+    conf = msgspec.structs.replace(conf, monitor=m)
+    try:
+        main(conf)
+    except (DatabaseError, MonitorError) as e:
+        print(f"fleetwatch monitor: {e}", file=sys.stderr)
+        return 1
+    return 0

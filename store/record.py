@@ -1,0 +1,222 @@
+"""Record runs to MCAP: a robot's frames and poses from the bus, anomaly reports, or a sim run directly.
+
+- ``record(conf, robot_id, out)`` — ``fleetwatch store record``: subscribes to everything robot ``robot_id``
+  publishes, writes its frames and poses (the exact bytes received) plus the cameras' ``camera_info`` from
+  ``fleet.toml``. A message that does not decode is logged, counted and skipped; it never costs what was
+  already written. For a lossless clean run, have the agent publish with ``frame_congestion = "block"``
+  (or replay a file, which always blocks): a subscriber cannot undo a drop at the publisher.
+- ``record_anomalies(session, writer, site, stop_event)`` — used by the store service: every report of
+  the site, with its regions as Foxglove image annotations over the query image it carries.
+- ``write_sim_run(path, ...)`` — ``fleetwatch store export``: a simulated pass straight to MCAP, no bus
+  (``fleetwatch up`` uses it for the first-start clean run).
+
+Zenoh callbacks run on Zenoh's threads; they only enqueue. One writer thread (the caller's) writes, so the
+MCAP writer needs no lock and a slow disk never blocks Zenoh's receive threads for long.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fleet import keys, messages
+from fleet.config import CameraConf, FleetConfig
+from fleet.messages import AnomalyReport, Frame, PoseMsg
+from store.mcap_io import RunWriter
+
+log = logging.getLogger(__name__)
+
+_STOP = object()
+
+
+@dataclass
+class RecordCounts:
+    frames: int = 0
+    poses: int = 0
+    reports: int = 0
+    bad: int = 0  # messages that did not decode or did not match their key
+    by_camera: dict[str, int] = field(default_factory=dict)
+
+
+def _decode_sample(key: str, data: bytes, robot_id: str | None) -> Frame | PoseMsg | AnomalyReport | None:
+    """Decode a robot sample; ``MessageError`` when it is malformed or claims another robot or camera."""
+    try:
+        info = keys.parse(key)
+    except ValueError as e:
+        raise messages.MessageError(str(e)) from e
+    if robot_id is not None and info.robot_id != robot_id:
+        return None
+    typ = {"image": Frame, "pose": PoseMsg, "anomalies": AnomalyReport}.get(info.subject)
+    if typ is None:
+        return None  # stats and other subjects are not part of a run
+    msg = messages.decode(data, typ)
+    if msg.robot_id != info.robot_id or getattr(msg, "camera", info.camera) != info.camera:
+        raise messages.MessageError(
+            f"message for {msg.robot_id}/{getattr(msg, 'camera', '')} arrived on key {key}")
+    return msg
+
+
+def _drain(q: queue.Queue, writer: RunWriter, counts: RecordCounts, robot_id: str | None, stop: Any,
+           end: float | None, flush_s: float, kinds: tuple[type, ...],
+           before_first: Callable[[float], None] | None = None) -> None:
+    """Write queued samples until the stop marker; ``before_first(stamp)`` runs before the first write."""
+    last_flush = time.monotonic()
+    stopping = False
+    while True:
+        if not stopping and (stop.is_set() or (end is not None and time.monotonic() >= end)):
+            stopping = True
+            q.put(_STOP)
+        try:
+            item = q.get(timeout=0.1)
+        except queue.Empty:
+            if time.monotonic() - last_flush >= flush_s:
+                writer.flush()
+                last_flush = time.monotonic()
+            continue
+        if item is _STOP:
+            return
+        key, data = item
+        try:
+            msg = _decode_sample(key, data, robot_id)
+        except messages.MessageError as e:
+            counts.bad += 1
+            log.warning("recorder: skipping bad message on %s (%d so far): %s", key, counts.bad, e)
+            continue
+        if msg is None or not isinstance(msg, kinds):
+            continue
+        if before_first is not None:
+            before_first(msg.stamp)
+            before_first = None
+        writer.write(msg, data)
+        if isinstance(msg, Frame):
+            counts.frames += 1
+            counts.by_camera[msg.camera] = counts.by_camera.get(msg.camera, 0) + 1
+        elif isinstance(msg, PoseMsg):
+            counts.poses += 1
+        else:
+            counts.reports += 1
+
+
+def _enqueue(q: queue.Queue):
+    def callback(sample: Any) -> None:
+        q.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    return callback
+
+
+def record(conf: FleetConfig, robot_id: str, out: str | Path, *, connect: list[str] | None = None,
+           duration: float | None = None, stop_event: threading.Event | Any = None,
+           ready_event: threading.Event | Any = None, flush_s: float = 1.0, views: bool = True) -> RecordCounts:
+    """Record robot ``robot_id``'s frames and poses into ``out`` until ``stop_event`` or ``duration``.
+
+    ``ready_event`` (optional) is set once the subscription is declared, so a caller can start publishing.
+    ``views=False`` leaves out the Foxglove views (half the size; replay and the store need only the wire).
+    """
+    from agents.agent import session_config
+    from fleet import bus
+
+    robot = conf.robot(robot_id)
+    stop = stop_event if stop_event is not None else threading.Event()
+    counts = RecordCounts()
+    q: queue.Queue = queue.Queue()
+    meta = {"site": conf.site, "robot_id": robot_id, "kind": "recording"}
+    info_written = False
+
+    def camera_info(stamp: float) -> None:
+        """Stamped at the run's first message, so Foxglove's timeline starts with the run, not in 1970."""
+        nonlocal info_written
+        for cam in robot.cameras:
+            writer.write_camera_info(robot_id, cam.name, cam.intrinsics, cam.extrinsics, stamp=stamp)
+        info_written = True
+
+    with RunWriter(out, metadata=meta, flush_s=flush_s, views=views) as writer:
+        writer.flush()
+        with bus.open_session(session_config(conf, connect)) as session:
+            sub = session.declare_subscriber(keys.robot_all(conf.site, robot_id), _enqueue(q))
+            log.info("recording robot %s of site %s into %s", robot_id, conf.site, out)
+            if ready_event is not None:
+                ready_event.set()
+            end = None if duration is None else time.monotonic() + duration
+            try:
+                _drain(q, writer, counts, robot_id, stop, end, flush_s, (Frame, PoseMsg), camera_info)
+            finally:
+                sub.undeclare()
+        # samples that arrived between the stop marker and undeclare
+        while not q.empty():
+            q.put(_STOP)
+            _drain(q, writer, counts, robot_id, threading.Event(), None, flush_s, (Frame, PoseMsg),
+                   None if info_written else camera_info)
+        if not info_written:  # an empty recording still says which cameras it was for
+            camera_info(time.time())
+    log.info("recorded %d frames %s, %d poses into %s (%d bad messages skipped)", counts.frames,
+             counts.by_camera, counts.poses, out, counts.bad)
+    return counts
+
+
+def record_anomalies(session: Any, writer: RunWriter, site: str, stop_event: threading.Event | Any,
+                     *, flush_s: float = 1.0) -> RecordCounts:
+    """Write every anomaly report of ``site`` (+ annotations and images it carries) until ``stop_event``.
+
+    Blocks; run it in a thread of the store service. The caller owns ``session`` and ``writer``.
+    """
+    counts = RecordCounts()
+    q: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber(keys.all_anomalies(site), _enqueue(q))
+    try:
+        _drain(q, writer, counts, None, stop_event, None, flush_s, (AnomalyReport,))
+    finally:
+        sub.undeclare()
+    while not q.empty():
+        q.put(_STOP)
+        _drain(q, writer, counts, None, threading.Event(), None, flush_s, (AnomalyReport,))
+    log.info("recorded %d anomaly reports of site %s (%d bad skipped)", counts.reports, site, counts.bad)
+    return counts
+
+
+def write_sim_run(path: str | Path, site: str, seed: int, robot_id: str, camera_conf: list[CameraConf],
+                  kind: str = "reference", *, run_seed: int = 0, sim_path: str = "main", n_frames: int | None = None,
+                  duration: float | None = None, pose_rate_hz: float = 20.0, nuisances: str | None = None,
+                  encoding: str = "jpeg", jpeg_quality: int = 90, views: bool = True) -> RecordCounts:
+    """Write one simulated pass of sim site ``site`` (e.g. ``office``) for ``robot_id`` straight to MCAP.
+
+    ``seed`` builds the site, ``run_seed`` the pass (noise, changes); ``sim_path`` is the route ("main",
+    "second"). Frames are encoded exactly as the agent would publish them, so a clean run exported here
+    and one recorded from the bus are interchangeable for the store. Stamps are the simulator's clock.
+    """
+    from agents.agent import default_conf, make_frame
+    from agents.sources import ImageEvent, SimSource
+
+    cams = {c.name: (c.intrinsics, c.extrinsics, c.rate_hz) for c in camera_conf}
+    src = SimSource(f"sim:{site}:seed={seed}:kind={kind}", site, seed=seed, kind=kind, run_seed=run_seed,
+                    path=sim_path, n_frames=n_frames, duration=duration, nuisances=nuisances, cameras=cams,
+                    pose_rate_hz=pose_rate_hz)
+    aconf = dict(default_conf, encoding=encoding, jpeg_quality=jpeg_quality)
+    counts = RecordCounts()
+    seqs: dict[str, int] = {}
+    pose_seq = 0
+    meta = {"robot_id": robot_id, "kind": kind, "sim_site": site, "seed": str(seed), "run_seed": str(run_seed),
+            "path": sim_path}
+    first = min([p.stamp for p in src.poses[:1]] + [float(r.stamps[0]) for r in src.runs.values() if len(r)])
+    with RunWriter(path, metadata=meta, views=views) as w:
+        for c in camera_conf:
+            w.write_camera_info(robot_id, c.name, c.intrinsics, c.extrinsics, stamp=first)
+        for ev in src.events():
+            if isinstance(ev, ImageEvent):
+                seq = seqs.get(ev.camera, 0)
+                w.write_frame(make_frame(ev, robot_id, ev.camera, seq, ev.stamp, aconf))
+                seqs[ev.camera] = seq + 1
+                counts.frames += 1
+                counts.by_camera[ev.camera] = seq + 1
+            else:
+                w.write_pose(PoseMsg(robot_id, ev.stamp, pose_seq, ev.pose))
+                pose_seq += 1
+                counts.poses += 1
+    log.info("exported sim %s seed %d (%s) for %s: %d frames, %d poses → %s", site, seed, kind, robot_id,
+             counts.frames, counts.poses, path)
+    return counts

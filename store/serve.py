@@ -1,0 +1,568 @@
+"""``fleetwatch store serve``: reference keyframes of clean runs, answered by camera pose over Zenoh.
+
+What the store does, and why:
+
+- **Keyframes**: every frame of the clean runs, with its *camera* pose = base pose interpolated at the
+  frame's stamp (``geometry.interpolate``: lerp + slerp) ∘ the camera's extrinsics (from the run's
+  ``camera_info``, else ``fleet.toml``). One ``KeyframeIndex`` per camera name: a reference taken by any
+  robot's ``front`` camera serves every robot's ``front`` camera (same mounting and intrinsics assumed).
+- **Features** per backend are extracted with the same ``Pipeline.extract`` the detector uses (same
+  preprocessing) — eagerly for the configured backend at start, lazily (only the keyframes asked for) for
+  any other — and cached next to the run as ``RUN.mcap.features-BACKEND-HASH.msgpack`` (``Features.to_bytes``
+  per keyframe; HASH covers the backend settings and preset), so a restart costs a file read.
+- **Δ** is self-calibrated per camera and backend from pairs of consecutive clean-run frames (a clean run
+  has, by definition, no change between neighbouring frames), cached beside the features as JSON.
+- **Queries** (``keys.store_reference``: ``ReferenceQuery`` → ``ReferenceReply``) and calibration requests
+  (``keys.store_calibration``) are handed from the Zenoh callback to a worker pool, so several detectors
+  are served at once and a slow first-time feature extraction never blocks the network thread. A query
+  that does not decode gets an error reply naming the problem; nothing a client sends stops the store.
+- **Recording**: with ``store.record_anomalies`` every ``AnomalyReport`` heard is written to
+  ``store.root/anomalies-<time>.mcap`` (``store.record``'s recorder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import sys
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from fleet.conf import ConfigError, merge_conf
+from fleet.config import FleetConfig
+from fleet.geometry import Pose, StampedPose, interpolate
+
+log = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "workers": 4,  # threads answering queries (feature extraction releases the GIL in OpenCV / torch)
+    "calibration_pairs": 16,  # consecutive-frame pairs per camera used to self-calibrate Δ
+    "calibration_stride": 1,  # frames between the two members of a calibration pair
+    "max_pose_gap_s": 1.0,  # no keyframe where the bracketing poses are further apart than this
+    "cache": True,  # cache features / calibration next to the run files
+    "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
+}
+
+
+class StoreError(RuntimeError):
+    """A clean run that cannot be served (missing file, no frames, no poses); the message says which."""
+
+
+@dataclass(frozen=True)
+class RefFrame:
+    """One reference keyframe: a clean-run frame with its camera pose in the map frame."""
+
+    keyframe_id: str
+    robot_id: str
+    camera: str
+    stamp: float
+    camera_pose: Pose
+    jpeg: bytes
+    run: str = ""  # the run file it came from (where its feature cache lives)
+
+
+def _extrinsics(conf: FleetConfig | None, robot_id: str, camera: str) -> Pose | None:
+    if conf is None:
+        return None
+    for r in conf.robots:
+        if r.robot_id == robot_id:
+            for c in r.cameras:
+                if c.name == camera:
+                    return c.extrinsics
+    return None
+
+
+def _to_jpeg(frame: Any) -> bytes:
+    """References travel as JPEG; a png/raw clean-run frame is re-encoded once at load."""
+    if frame.encoding == "jpeg":
+        return bytes(frame.data)
+    import cv2
+    import numpy as np
+
+    if frame.encoding == "raw":
+        img = np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, 3)
+    else:
+        img = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    if not ok:
+        raise StoreError(f"cannot encode frame {frame.robot_id}/{frame.camera}#{frame.seq} as JPEG")
+    return buf.tobytes()
+
+
+def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: float = 1.0) -> list[RefFrame]:
+    """Keyframes of one clean-run MCAP (frames whose stamp has an interpolable base pose)."""
+    from fleet.messages import Frame, PoseMsg
+    from store.mcap_io import read_camera_info, read_messages
+
+    path = Path(path)
+    if not path.is_file():
+        raise StoreError(f"clean run {path} does not exist")
+    infos = read_camera_info(path)
+    poses: dict[str, list[StampedPose]] = {}
+    frames: list[Frame] = []
+    for msg in read_messages(path):
+        if isinstance(msg, PoseMsg):
+            poses.setdefault(msg.robot_id, []).append(StampedPose(msg.stamp, msg.pose))
+        elif isinstance(msg, Frame):
+            frames.append(msg)
+    for buf in poses.values():
+        buf.sort(key=lambda p: p.stamp)
+    out: list[RefFrame] = []
+    skipped = 0
+    for f in frames:
+        ext = infos[(f.robot_id, f.camera)][1] if (f.robot_id, f.camera) in infos else \
+            _extrinsics(conf, f.robot_id, f.camera)
+        if ext is None:
+            raise StoreError(f"{path}: no camera_info for {f.robot_id}/{f.camera} and it is not in fleet.toml; "
+                             "cannot place its frames")
+        base = interpolate(poses.get(f.robot_id, []), f.stamp, max_gap=max_pose_gap_s)
+        if base is None:
+            skipped += 1
+            continue
+        out.append(RefFrame(f"{path.stem}/{f.robot_id}/{f.camera}/{f.seq}", f.robot_id, f.camera, f.stamp,
+                            base.compose(ext), _to_jpeg(f), str(path)))
+    if skipped:
+        log.warning("%s: %d frames have no base pose within %.1f s; not used as references", path, skipped,
+                    max_pose_gap_s)
+    if not out:
+        raise StoreError(f"{path}: no frame with a pose ({len(frames)} frames, "
+                         f"{sum(map(len, poses.values()))} poses); is this a clean run?")
+    log.info("%s: %d keyframes", path, len(out))
+    return out
+
+
+def build_pipeline(conf: FleetConfig, backend: str | None = None) -> Any:
+    """The detector pipeline for ``backend`` (default: the configured one) with fleet.toml's settings.
+
+    Shared by the store (reference features) and the detector service (query features), so both sides
+    extract features the same way.
+    """
+    from detector.features import get_backend
+    from detector.pipeline import Pipeline
+
+    name = backend or conf.detector.backend
+    backend_conf = conf.backend_conf() if name == conf.detector.backend else None
+    return Pipeline(conf.detector.preset, conf.detector.pipeline or None, get_backend(name, backend_conf))
+
+
+def _fingerprint(pipeline: Any, preset: str, pipeline_conf: dict) -> str:
+    be = pipeline.backend
+    blob = json.dumps({"backend": be.name, "settings": be.settings(), "preset": preset,
+                       "pipeline": pipeline_conf}, sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()[:10]
+
+
+class _BackendState:
+    """Features and calibrations of one backend (guarded by its lock)."""
+
+    def __init__(self, pipeline: Any, fingerprint: str) -> None:
+        self.pipeline = pipeline
+        self.fingerprint = fingerprint
+        self.lock = threading.Lock()
+        self.features: dict[str, Any] = {}  # keyframe id -> Features
+        self.calibration: dict[str, Any] = {}  # camera -> Calibration
+        self.loaded_runs: set[str] = set()
+        self.dirty_runs: set[str] = set()
+
+
+class ReferenceStore:
+    """Keyframes by camera, features and Δ per backend; thread-safe answers to ``ReferenceQuery``."""
+
+    def __init__(self, frames: Sequence[RefFrame], conf: FleetConfig, serve_conf: dict[str, Any] | None = None,
+                 pipeline_factory: Any = None) -> None:
+        from store.index import KeyframeIndex
+
+        self.conf = conf
+        self.serve_conf = merge_conf(default_conf, serve_conf, "store serve")
+        self._factory = pipeline_factory or (lambda name: build_pipeline(conf, name))
+        self.by_camera: dict[str, list[RefFrame]] = {}
+        for f in frames:
+            self.by_camera.setdefault(f.camera, []).append(f)
+        for v in self.by_camera.values():
+            v.sort(key=lambda f: (f.robot_id, f.stamp))
+        self.index = {cam: KeyframeIndex([f.camera_pose for f in v]) for cam, v in self.by_camera.items()}
+        self._backends: dict[str, _BackendState] = {}
+        self._lock = threading.Lock()
+        self.n_queries = 0
+        self.n_errors = 0
+        self._last_save = 0.0
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self.by_camera.values())
+
+    # -- backends, features, calibration
+    def backend(self, name: str) -> _BackendState:
+        with self._lock:
+            st = self._backends.get(name)
+            if st is None:
+                pipe = self._factory(name)
+                st = self._backends[name] = _BackendState(
+                    pipe, _fingerprint(pipe, self.conf.detector.preset, self.conf.detector.pipeline))
+            return st
+
+    def _cache_path(self, run: str, st: _BackendState, what: str) -> Path:
+        ext = "json" if what == "calib" else "msgpack"
+        return Path(f"{run}.{what}-{st.pipeline.backend.name}-{st.fingerprint}.{ext}")
+
+    def _load_cache(self, st: _BackendState, run: str) -> None:
+        if run in st.loaded_runs or not run or not self.serve_conf["cache"]:
+            return
+        st.loaded_runs.add(run)
+        from detector.features import Features
+
+        p = self._cache_path(run, st, "features")
+        if p.is_file():
+            try:
+                blobs = msgspec.msgpack.decode(p.read_bytes(), type=dict[str, bytes])
+                st.features.update({k: Features.from_bytes(v) for k, v in blobs.items()})
+                log.info("%s: %d cached feature sets", p, len(blobs))
+            except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as e:
+                log.warning("%s: unreadable feature cache (%s); re-extracting", p, e)
+
+    def save_cache(self, min_interval_s: float = 0.0) -> None:
+        """Write the feature caches of runs that gained features (at most every ``min_interval_s``)."""
+        if not self.serve_conf["cache"]:
+            return
+        now = time.monotonic()
+        if min_interval_s and now - self._last_save < min_interval_s:
+            return
+        self._last_save = now
+        for st in list(self._backends.values()):
+            with st.lock:
+                runs, st.dirty_runs = st.dirty_runs, set()
+                for run in runs:
+                    ids = {f.keyframe_id for v in self.by_camera.values() for f in v if f.run == run}
+                    blobs = {k: st.features[k].to_bytes() for k in ids if k in st.features}
+                    p = self._cache_path(run, st, "features")
+                    tmp = p.with_suffix(".tmp")
+                    try:
+                        tmp.write_bytes(msgspec.msgpack.encode(blobs))
+                        tmp.replace(p)
+                    except OSError as e:
+                        log.warning("cannot write feature cache %s: %s", p, e)
+
+    def features(self, name: str, frames: Iterable[RefFrame]) -> list[Any]:
+        """Features of ``frames`` for backend ``name``, extracted on first use and cached."""
+        import cv2
+        import numpy as np
+
+        st = self.backend(name)
+        out = []
+        for f in frames:
+            with st.lock:
+                self._load_cache(st, f.run)
+                feats = st.features.get(f.keyframe_id)
+                if feats is None:
+                    img = cv2.imdecode(np.frombuffer(f.jpeg, np.uint8), cv2.IMREAD_COLOR)
+                    if img is None:
+                        raise StoreError(f"keyframe {f.keyframe_id}: JPEG does not decode")
+                    feats = st.features[f.keyframe_id] = st.pipeline.extract(img)
+                    if f.run:
+                        st.dirty_runs.add(f.run)
+            out.append(feats)
+        return out
+
+    def calibration(self, camera: str, name: str) -> Any | None:
+        """Δ calibration of ``camera`` for backend ``name`` from consecutive clean-run frames (cached)."""
+        st = self.backend(name)
+        with st.lock:
+            if camera in st.calibration:
+                return st.calibration[camera]
+        frames = self.by_camera.get(camera)
+        if not frames:
+            return None
+        runs = sorted({f.run for f in frames if f.run})
+        cpath = self._cache_path(runs[0], st, "calib") if runs and self.serve_conf["cache"] else None
+        if cpath is not None and cpath.is_file():
+            try:
+                from detector.calibrate import Calibration
+
+                cal = msgspec.json.decode(cpath.read_bytes(), type=dict[str, Calibration]).get(camera)
+                if cal is not None:
+                    with st.lock:
+                        st.calibration[camera] = cal
+                    return cal
+            except (msgspec.DecodeError, msgspec.ValidationError, ValueError, ImportError) as e:
+                log.warning("%s: unreadable calibration cache (%s); recalibrating", cpath, e)
+        pairs = self._calibration_pairs(frames)
+        if not pairs:
+            log.warning("camera %s: no consecutive clean-run frames to calibrate Δ from", camera)
+            return None
+        from detector.calibrate import calibrate
+
+        feats = self.features(name, [f for pair in pairs for f in pair])  # the pipeline's features, cached
+        t0 = time.perf_counter()
+        cal = calibrate(st.pipeline.backend, list(zip(feats[0::2], feats[1::2], strict=True)), camera=camera)
+        log.info("camera %s, backend %s: Δ = %.3f from %d clean pairs (%.1f s)", camera, name, cal.delta,
+                 len(pairs), time.perf_counter() - t0)
+        with st.lock:
+            st.calibration[camera] = cal
+            all_cal = dict(st.calibration)
+        if cpath is not None:
+            try:
+                cpath.write_bytes(msgspec.json.encode(all_cal))
+            except OSError as e:
+                log.warning("cannot write calibration cache %s: %s", cpath, e)
+        return cal
+
+    def _calibration_pairs(self, frames: list[RefFrame]) -> list[tuple[RefFrame, RefFrame]]:
+        stride = max(1, int(self.serve_conf["calibration_stride"]))
+        n = int(self.serve_conf["calibration_pairs"])
+        pairs = [(a, b) for a, b in zip(frames, frames[stride:], strict=False)
+                 if a.robot_id == b.robot_id and b.stamp > a.stamp]
+        if len(pairs) > n:  # spread over the whole run, not just its start
+            step = len(pairs) / n
+            pairs = [pairs[int(i * step)] for i in range(n)]
+        return pairs
+
+    def prepare(self, name: str, stop_event: Any = None) -> bool:
+        """Extract every keyframe's features and calibrate every camera for ``name`` (then cache).
+
+        Returns False when ``stop_event`` interrupted it (what was extracted is cached all the same).
+        """
+        t0 = time.perf_counter()
+        last_log = t0
+        for cam, frames in self.by_camera.items():
+            for i, f in enumerate(frames):
+                if stop_event is not None and stop_event.is_set():
+                    self.save_cache()
+                    return False
+                self.features(name, [f])
+                self.save_cache(min_interval_s=30.0)  # an interrupted first start keeps what it extracted
+                if time.perf_counter() - last_log > 10.0:
+                    last_log = time.perf_counter()
+                    log.info("camera %s: features of %d/%d keyframes", cam, i + 1, len(frames))
+            self.save_cache()
+            if stop_event is not None and stop_event.is_set():
+                return False
+            self.calibration(cam, name)
+        log.info("backend %s ready for %d keyframes in %.1f s", name, len(self), time.perf_counter() - t0)
+        return True
+
+    # -- queries
+    def answer(self, q: Any) -> Any:
+        """``ReferenceQuery`` → ``ReferenceReply``: top-k admissible keyframes with features and Δ."""
+        from fleet.messages import Keyframe, ReferenceReply
+
+        self.n_queries += 1
+        frames = self.by_camera.get(q.camera)
+        if not frames:
+            return ReferenceReply([], reason=f"the store has no reference keyframes for camera {q.camera!r} "
+                                             f"(cameras: {sorted(self.by_camera)})")
+        if q.top_k < 1 or not q.max_distance > 0 or not q.max_angle_deg > 0:
+            return ReferenceReply([], reason=f"invalid limits top_k={q.top_k} max_distance={q.max_distance} "
+                                             f"max_angle_deg={q.max_angle_deg}")
+        cands = self.index[q.camera].query(q.camera_pose, q.max_distance, q.max_angle_deg, min(q.top_k, 16))
+        if not cands:
+            near = self.index[q.camera].query(q.camera_pose, 1e9, 180.0, 1)
+            detail = (f"; nearest is {near[0].distance:.2f} m / {near[0].angle_deg:.0f}° away" if near else "")
+            return ReferenceReply([], reason=f"no reference within {q.max_distance} m and {q.max_angle_deg}° "
+                                             f"of the camera pose{detail}")
+        chosen = [frames[c.index] for c in cands]
+        feats: list[Any] = [None] * len(chosen)
+        delta = None
+        if q.backend:
+            feats = self.features(q.backend, chosen)
+            cal = self.calibration(q.camera, q.backend)
+            delta = None if cal is None else float(cal.delta)
+            self.save_cache(min_interval_s=30.0)  # lazily extracted features: persisted now and then, and at exit
+        kfs = [Keyframe(f.keyframe_id, f.camera, f.stamp, f.camera_pose, c.distance, c.angle_deg, f.jpeg, ft)
+               for f, c, ft in zip(chosen, cands, feats, strict=True)]
+        return ReferenceReply(kfs, delta=delta)
+
+    def calibrations(self, name: str, camera: str | None = None) -> dict[str, Any]:
+        cams = [camera] if camera else sorted(self.by_camera)
+        out = {}
+        for cam in cams:
+            cal = self.calibration(cam, name)
+            if cal is not None:
+                out[cam] = cal
+        return out
+
+
+# --- the service -------------------------------------------------------------------------------------------
+def _reply_reference(store: ReferenceStore, query: Any) -> None:
+    from fleet import messages
+
+    try:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            q = messages.decode(payload, messages.ReferenceQuery)
+        except messages.MessageError as e:
+            store.n_errors += 1
+            log.warning("malformed reference query: %s", e)
+            query.reply_err(f"malformed ReferenceQuery: {e}".encode())
+            return
+        try:
+            reply = store.answer(q)
+        except Exception as e:  # noqa: BLE001 - a failing query must never stop the store
+            store.n_errors += 1
+            log.exception("reference query for %s/%s failed", q.robot_id, q.camera)
+            query.reply_err(f"store failed on this query: {type(e).__name__}: {e}".encode())
+            return
+        query.reply(query.key_expr, messages.encode(reply))
+    finally:
+        query.drop()
+
+
+def _reply_calibration(store: ReferenceStore, query: Any, default_backend: str) -> None:
+    from detector.features import ENCODER
+
+    try:
+        params: dict[str, str] = {}
+        try:
+            if query.payload is not None and query.payload.to_bytes():
+                params = msgspec.msgpack.decode(query.payload.to_bytes(), type=dict[str, str])
+            cals = store.calibrations(params.get("backend") or default_backend, params.get("camera"))
+            query.reply(query.key_expr, ENCODER.encode({k: msgspec.to_builtins(v) for k, v in cals.items()}))
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            query.reply_err(f"malformed calibration request (expected msgpack {{camera, backend}}): {e}".encode())
+        except Exception as e:  # noqa: BLE001
+            log.exception("calibration request failed")
+            query.reply_err(f"store failed on this request: {type(e).__name__}: {e}".encode())
+    finally:
+        query.drop()
+
+
+def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event: Any = None, *,
+         serve_conf: dict[str, Any] | None = None, ready_event: Any = None, session: Any = None,
+         store: ReferenceStore | None = None, pipeline_factory: Any = None) -> int:
+    """Serve the clean runs until ``stop_event``; ``ready_event`` is set once queries are answered.
+
+    ``runs`` default to ``store.runs`` of the config (relative to ``store.root``). A given ``session`` is
+    used as is (not closed); otherwise a client session to the bus's router(s) is opened and closed.
+    ``pipeline_factory(backend_name)`` replaces ``build_pipeline`` (tests, benchmarks).
+    """
+    from fleet import keys
+
+    stop_event = stop_event or threading.Event()
+    sconf = merge_conf(default_conf, serve_conf, "store serve")
+    if store is None:
+        paths = [Path(p) for p in runs] if runs else [conf.path(conf.store.root) / r for r in conf.store.runs]
+        if not paths:
+            raise ConfigError("store serve: no clean run given (--run FILE.mcap or store.runs in fleet.toml)")
+        frames: list[RefFrame] = []
+        for p in paths:
+            frames += load_run(p, conf, sconf["max_pose_gap_s"])
+        store = ReferenceStore(frames, conf, sconf, pipeline_factory)
+    if sconf["eager"] and not store.prepare(conf.detector.backend, stop_event):
+        log.info("store stopped while preparing features")
+        return 0
+    pool = ThreadPoolExecutor(max_workers=int(sconf["workers"]), thread_name_prefix="store-query")
+    own = session is None
+    sess = open_service_session(conf) if own else session
+    recorder = None
+    try:
+        site = conf.site
+        qa = sess.declare_queryable(keys.store_reference(site), lambda q: pool.submit(_reply_reference, store, q))
+        qc = sess.declare_queryable(keys.store_calibration(site),
+                                    lambda q: pool.submit(_reply_calibration, store, q, conf.detector.backend))
+        if conf.store.record_anomalies:
+            recorder = _start_recorder(conf, sess)
+        log.info("store serving %d keyframes (%s) on %s", len(store),
+                 ", ".join(f"{c}: {len(v)}" for c, v in store.by_camera.items()), keys.store_reference(site))
+        if ready_event is not None:
+            ready_event.set()
+        while not stop_event.wait(0.2):
+            pass
+        qa.undeclare()
+        qc.undeclare()
+    finally:
+        if recorder is not None:
+            _stop_recorder(recorder)
+        pool.shutdown(wait=True, cancel_futures=True)
+        store.save_cache()
+        if own:
+            sess.close()
+    log.info("store stopped (%d queries, %d errors)", store.n_queries, store.n_errors)
+    return 0
+
+
+def _service_config(conf: FleetConfig) -> Any:
+    """A service joins the bus as a client of the router(s) when the fleet runs a router, else as configured."""
+    from fleet import bus
+
+    return bus.client_of(conf.bus) if conf.bus.mode == "router" else bus.zenoh_config(conf.bus)
+
+
+def open_service_session(conf: FleetConfig) -> Any:
+    """Open a service's session; an unreachable router is a ``ConfigError`` that says what to start."""
+    from fleet import bus
+
+    try:
+        return bus.open_session(_service_config(conf))
+    except Exception as e:  # zenoh raises ZError, whose type is not exported stably
+        where = ", ".join(conf.bus.connect or conf.bus.listen) or "(no endpoint configured)"
+        raise ConfigError(f"cannot join the bus at {where} ({e}); is the router running? "
+                          "`fleetwatch up` starts one") from e
+
+
+class _Recorder:
+    """``store.record.record_anomalies`` in a thread with its own writer and stop event."""
+
+    def __init__(self, conf: FleetConfig, session: Any) -> None:
+        from store.mcap_io import RunWriter
+
+        self.path = conf.path(conf.store.root) / time.strftime("anomalies-%Y%m%d-%H%M%S.mcap")
+        self.writer = RunWriter(self.path, metadata={"kind": "anomalies", "site": conf.site})
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, args=(session, conf.site), name="store-recorder",
+                                       daemon=True)
+        self.thread.start()
+        log.info("recording anomaly reports to %s", self.path)
+
+    def _run(self, session: Any, site: str) -> None:
+        from store import record
+
+        try:
+            record.record_anomalies(session, self.writer, site, self.stop)
+        except Exception:  # noqa: BLE001 - a failing recorder must not stop the store
+            log.exception("the anomaly recorder failed")
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10.0)
+        self.writer.close()
+
+
+def _start_recorder(conf: FleetConfig, session: Any) -> _Recorder:
+    return _Recorder(conf, session)
+
+
+def _stop_recorder(handle: _Recorder) -> None:
+    try:
+        handle.close()
+    except Exception:  # noqa: BLE001 - shutting down: log, keep closing the rest
+        log.exception("closing the anomaly recorder failed")
+
+
+# --- CLI -------------------------------------------------------------------------------------------------
+def configure_serve(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``fleetwatch store serve`` (``store.cli`` adds this sub-command)."""
+    parser.add_argument("--config", default="fleet.toml", help="fleet.toml (default: %(default)s)")
+    parser.add_argument("--run", action="append", default=[], metavar="FILE.mcap",
+                        help="a clean run to serve (repeatable; default: store.runs of the config)")
+    parser.add_argument("--lazy", action="store_true",
+                        help="extract features on first query instead of before serving")
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from fleet import config
+    from fleet.procs import stop_on_signals
+
+    conf = config.load(args.config)
+    try:
+        with stop_on_signals() as stop:
+            return main(conf, args.run or None, stop, serve_conf={"eager": not args.lazy})
+    except StoreError as e:
+        print(f"fleetwatch store serve: {e}", file=sys.stderr)
+        return 1

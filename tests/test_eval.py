@@ -1,0 +1,146 @@
+"""``fleetwatch eval``: pose-based reference selection, self-calibration from the clean run, the report.
+
+The harness is tested with a small stand-in detector (phase-correlation shift + image difference, real
+SIFT features for the self-calibration), so its bookkeeping is checked independently of the pipeline's
+quality; ``test_eval_cli.py`` runs the real pipeline through the console script.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from test_dataset import STEP_M, make_pairs_dataset, make_runs_dataset
+
+from detector.evaluate import build_jobs, default_conf, evaluate
+from detector.report import Region, Report, cannot_compare
+from fleet.conf import merge_conf
+from fleet.dataset import load_dataset
+from fleet.geometry import Pose
+from store.index import KeyframeIndex
+
+
+class DiffDetector:
+    """Stand-in for ``detector.pipeline.Pipeline``: align by phase correlation, threshold the difference."""
+
+    def __init__(self) -> None:
+        from detector.features import get_backend
+
+        self.backend = get_backend("sift", {"max_keypoints": 400})
+        self.deltas: list[float | None] = []
+
+    def extract(self, image: np.ndarray):
+        return self.backend.extract(image)
+
+    def compare(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None) -> Report:
+        assert ref_feats is not None and query_feats is not None  # the harness passes cached features
+        self.deltas.append(delta)
+        r = cv2.cvtColor(ref_image, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        q = cv2.cvtColor(query_image, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        (dx, dy), _ = cv2.phaseCorrelate(r, q)
+        r, q = ref_image.astype(np.float32), query_image.astype(np.float32)
+        h, w = q.shape[:2]
+        if abs(dx) > w / 2:
+            return cannot_compare("too little overlap", image_size=(w, h))
+        shift = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
+        warped = cv2.warpAffine(r, shift, (w, h))
+        valid = cv2.warpAffine(np.ones((h, w), np.float32), shift, (w, h)) > 0.99
+        valid = cv2.erode(valid.astype(np.uint8), np.ones((3, 3))) > 0
+        diff = (np.abs(warped - q).max(axis=2) > 40) & valid
+        diff = cv2.morphologyEx(diff.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3)))
+        diff = cv2.dilate(diff, np.ones((5, 5)))
+        n, _, stats, _ = cv2.connectedComponentsWithStats(diff)
+        regions = [
+            Region("segment", (int(x), int(y), int(x + bw), int(y + bh)), 1.0)
+            for x, y, bw, bh, area in stats[1:n] if area >= 60
+        ]
+        return Report(status="ok", regions=regions, delta=float(delta or 0), backend="diff", image_size=(w, h),
+                      timings_ms={"diff": 1.0})
+
+
+def test_reference_selection_picks_nearest_admissible_and_refuses_beyond_limits() -> None:
+    def cam(x: float, yaw_deg: float = 0.0) -> Pose:
+        from scipy.spatial.transform import Rotation
+
+        from fleet.geometry import OPTICAL_FROM_BASE_FORWARD
+
+        base = Pose.from_rt(Rotation.from_euler("z", yaw_deg, degrees=True), (x, 0.0, 0.0))
+        return base.compose(Pose.from_rt(OPTICAL_FROM_BASE_FORWARD, (0.0, 0.0, 1.0)))
+
+    index = KeyframeIndex([cam(0.0), cam(0.5), cam(1.0, yaw_deg=50.0), cam(3.0)])
+    got = index.query(cam(0.6), max_distance=1.0, max_angle_deg=30.0)
+    assert [c.index for c in got] == [1]
+    # the nearest frame (1.0 m) looks 50° away: refused, the admissible 0.5 m one is chosen
+    assert index.query(cam(0.95), 1.0, 30.0)[0].index == 1
+    assert index.query(cam(2.0), 0.8, 30.0) == []  # nothing within 0.8 m
+
+
+def test_jobs_choose_reference_by_pose(tmp_path: Path) -> None:
+    ds = load_dataset(make_runs_dataset(tmp_path))
+    jobs, problems, counts = build_jobs(ds, merge_conf(default_conf, {}, "eval"))
+    assert not problems and counts == {}
+    assert len(jobs) == 12
+    # query frame k is 0.05 m beside reference frames k and k+1: either is the nearest (ties → lower index)
+    for k, job in enumerate(jobs[:-1]):
+        assert job.ref_key[1] in (k, k + 1)
+        assert job.selection["distance_m"] == pytest.approx(STEP_M / 2, abs=1e-6)
+    far = jobs[-1]
+    assert far.ref_key is None and "no reference frame within 1.0 m" in far.reason
+
+
+def test_evaluate_runs_mode_end_to_end(tmp_path: Path) -> None:
+    root = make_runs_dataset(tmp_path / "ds")
+    det = DiffDetector()
+    out = tmp_path / "out"
+    r = evaluate(root, out, {"progress": False, "delta_subset": 4, "panels": 3}, pipeline=det)
+    m = r["metrics"]
+    assert r["frames_scored"] == 12 and m["cannot_compare_frames"] == 1
+    assert r["cannot_compare"] == {"reference selection: no reference frame within 1.0 m and 30.0°": 1}
+    assert m["change_free_frames"] >= 3 and m["frames_with_changes"] >= 4
+    assert set(m["recall_by_kind"]) == {"added", "removed"}
+    # the stand-in finds the pasted objects when (and only when) the right references are chosen
+    assert m["object"]["recall"] >= 0.8 and m["object"]["precision"] >= 0.8
+    assert m["pixel"]["frames"] == 12 and m["pixel"]["iou"] > 0.3
+    # the trivial full-frame box scores nothing under the one-to-one IoU ≥ 0.3 rule
+    assert r["trivial_full_frame"]["object"]["tp"] == 0
+    # Δ came from the reference run, and the same Δ was passed to every comparison
+    assert "self-calibrated" in r["delta_source"] or "failed" in r["delta_source"]
+    assert "reference run 'reference'" in r["delta_source"]
+    assert set(det.deltas[:11]) == {r["delta"]}
+    report = (out / "report.md").read_text()
+    for needle in ("trivial full-frame box", "## Definitions", "pairing", "no reference frame within",
+                   "peak memory", "| diff |"):
+        assert needle in report, needle
+    assert json.loads((out / "metrics.json").read_text())["metrics"]["object"]["tp"] == m["object"]["tp"]
+    assert len((out / "frames.jsonl").read_text().splitlines()) == 12
+    for png in ("f1_vs_delta.png", "recall_by_kind.png", "recall_by_size.png"):
+        assert cv2.imread(str(out / png)) is not None, png
+    assert len(r["delta_sweep"]) == 10 and r["delta_sweep"][0]["frames"] == 4
+    assert all((out / p).is_file() for p in r["panels"])
+
+
+def test_evaluate_pairs_mode(tmp_path: Path) -> None:
+    root = make_pairs_dataset(tmp_path / "ds")
+    r = evaluate(root, None, {"progress": False}, pipeline=DiffDetector())
+    assert r["mode"] == "pairs" and r["frames_scored"] == 6 and r["frames_listed_unlabelled"] == 1
+    assert "consecutive pairs' reference images" in r["delta_source"]
+    assert r["metrics"]["object"]["f1"] >= 0.8
+
+
+def test_bad_frames_are_listed_and_the_rest_scored(tmp_path: Path) -> None:
+    root = make_runs_dataset(tmp_path / "ds")
+    (root / "query_00/frames/000002.png").unlink()
+    (root / "query_00/gt/000003.json").write_text("{oops")
+    cv2.imwrite(str(root / "query_00/frames/000004.png"), np.zeros((10, 10, 3), np.uint8))
+    r = evaluate(root, tmp_path / "out", {"progress": False, "delta_subset": 0, "panels": 0},
+                 pipeline=DiffDetector())
+    assert r["frames_scored"] == 9 and r["delta_sweep"] == []  # delta_subset 0: no sweep
+    msgs = "\n".join(f"{p['path']}: {p['message']}" for p in r["problems"])
+    assert "000002.png" in msgs and "image file is missing" in msgs
+    assert "000003.json: ground truth is not valid JSON" in msgs
+    assert "000004.png: image is 10×10 but camera.toml says" in msgs
+    report = (tmp_path / "out/report.md").read_text()
+    assert "000003.json" in report and "## Input problems (not scored)" in report

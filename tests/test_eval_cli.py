@@ -1,0 +1,57 @@
+"""``fleetwatch eval`` through the console script, with the real pipeline, in both dataset modes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_dataset import make_pairs_dataset, make_runs_dataset
+
+from fleet.cli import main
+
+
+def _eval(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "fleet.cli", "eval", *args, "--no-progress"],
+                          capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_missing_dataset_toml_exits_nonzero_naming_the_file(tmp_path: Path, capsys) -> None:
+    assert main(["eval", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'dataset.toml'}: file is missing" in err
+
+
+def test_no_usable_reference_frame_exits_nonzero(tmp_path: Path, capsys) -> None:
+    root = make_runs_dataset(tmp_path / "ds", n_ref=3, n_query=3)
+    for f in (root / "reference/frames").iterdir():
+        f.unlink()
+    assert main(["eval", str(root), "--no-progress"]) == 2
+    assert "no reference frame has both an image and a pose" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("mode", ["runs", "pairs"])
+def test_eval_cli_end_to_end(tmp_path: Path, mode: str) -> None:
+    root = make_runs_dataset(tmp_path / "ds") if mode == "runs" else make_pairs_dataset(tmp_path / "ds")
+    out = tmp_path / "report"
+    # runs mode with the default preset's own (learned) backend, pairs mode with SIFT to keep the test short
+    backend = [] if mode == "runs" else ["--backend", "sift"]
+    p = _eval(str(root), "--out", str(out), "--limit", "8", "--sweep", "1", "--panels", "2", "--threads", "1",
+              *backend)
+    assert p.returncode == 0, p.stderr
+    assert "object P/R/F1" in p.stdout and str(out / "report.md") in p.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    n = 8 if mode == "runs" else 6  # --limit 8 of 12 query frames; pairs mode has 6 labelled pairs
+    assert m["mode"] == mode and m["frames_scored"] == n and m["preset"] == "default"
+    from detector.pipeline import DEFAULT_CONF
+
+    assert m["backend"] == (DEFAULT_CONF["backend"] if mode == "runs" else "sift")
+    assert m["metrics"]["frames"] == n and "object" in m["trivial_full_frame"]
+    assert m["timings_ms"]["compare_total"]["n"] >= 1 and m["peak_rss_mb"] > 0
+    report = (out / "report.md").read_text()
+    assert "## Definitions" in report and "trivial full-frame box" in report
+    assert len(m["delta_sweep"]) == 10 and (out / "f1_vs_delta.png").is_file()

@@ -1,0 +1,120 @@
+"""``fleetwatch up``: the whole local fleet as the README runs it — real processes, real sim, clean stop."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+
+@pytest.fixture
+def up_config(tmp_path, write_fleet):
+    """A small fleet (320×240, ORB) whose clean run is a short simulated pass written beforehand."""
+    from fleet import bus
+    from store.record import write_sim_run
+
+    port, mport = bus.free_port(), bus.free_port()
+    conf = write_fleet(f"tcp/127.0.0.1:{port}", ["r1", "r2"],
+                       detector='backend = "orb"\ndelta = 0.2',
+                       store='runs = ["clean.mcap"]',
+                       extra=f'[monitor]\nport = {mport}\ndatabase = "{tmp_path / "monitor.sqlite"}"')
+    (tmp_path / "runs").mkdir()
+    write_sim_run(tmp_path / "runs" / "clean.mcap", "demo", 0, "r1", list(conf.robot("r1").cameras),
+                  kind="reference", duration=20.0)
+    return tmp_path / "fleet.toml", mport
+
+
+def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_config):
+    path, mport = up_config
+    p = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--config", str(path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines: list[str] = []
+    seen = threading.Event()
+
+    def read() -> None:
+        for line in p.stdout:
+            lines.append(line)
+            if "anomal" in line and "bbox=" in line:
+                seen.set()
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    try:
+        assert seen.wait(90), "no anomaly printed in 90 s:\n" + "".join(lines[-40:])
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(40) == 0, "".join(lines[-40:])
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+    t.join(5)
+    out = "".join(lines)
+    assert f"monitor: http://127.0.0.1:{mport}/" in out
+    assert "router listening on tcp/127.0.0.1:" in out
+    assert "stopped (stopped)" in out
+    # every child exited by itself (0), none was killed
+    tail = [x for x in lines if x.startswith("stopped (")][0]
+    assert "None" not in tail and "-9" not in tail and "-15" not in tail, tail
+    left = ""
+    for _ in range(20):  # multiprocessing's resource tracker leaves when it sees its parent gone
+        left = subprocess.run(["ps", "-o", "pid,args", "--no-headers", "-s", str(p.pid)],
+                              capture_output=True, text=True).stdout.strip()
+        if not left:
+            break
+        time.sleep(0.25)
+    assert left == "", f"children left behind: {left}"
+
+
+def test_up_config_errors_exit_non_zero(tmp_path):
+    from fleet.cli import main
+
+    assert main(["up", "--config", str(tmp_path / "missing.toml")]) == 2
+    (tmp_path / "fleet.toml").write_text('site = "x"\nrobots = []\n[store]\nruns = ["nope.mcap"]\n')
+    assert main(["up", "--config", str(tmp_path / "fleet.toml"), "--no-monitor"]) == 2
+    assert main(["up", "--config", str(tmp_path / "fleet.toml"), "--duration", "-1"]) == 2
+
+
+def test_up_hub_mode_two_detectors_share_robots_from_another_host(tmp_path, write_fleet):
+    """``--no-robots --detectors 2``: the hub of a multi-host fleet; a robot joins by ``bus.connect``."""
+    import msgspec
+
+    from fleet import bus, keys, procs
+    from fleet.up import main as up_main
+    from store.record import write_sim_run
+
+    port = bus.free_port()
+    conf = write_fleet(f"tcp/127.0.0.1:{port}", ["r1", "r2"], detector='backend = "orb"\ndelta = 0.2',
+                       store='runs = ["clean.mcap"]\nrecord_anomalies = false')
+    conf = msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, connect=[f"tcp/127.0.0.1:{port}"]))
+    (tmp_path / "runs").mkdir()
+    write_sim_run(tmp_path / "runs" / "clean.mcap", "demo", 0, "r1", list(conf.robot("r1").cameras),
+                  kind="reference", duration=4.0)
+    import io
+
+    out = io.StringIO()
+    stop = threading.Event()
+    t = threading.Thread(target=up_main, args=(conf, stop),
+                         kwargs=dict(monitor=False, robots=False, detectors=2, out=out))
+    t.start()
+    try:
+        end = time.monotonic() + 60
+        while "no simulated robots" not in out.getvalue() and time.monotonic() < end and t.is_alive():
+            time.sleep(0.2)
+        assert "detector d2: up" in out.getvalue(), out.getvalue()
+        alive: set[str] = set()
+        with bus.open_session(bus.client_of(conf.bus)) as s:
+            sub = s.liveliness().declare_subscriber(keys.all_detectors_alive(conf.site),
+                                                    lambda smp: alive.add(str(smp.key_expr)), history=True)
+            time.sleep(1.0)
+            sub.undeclare()
+        assert alive == {keys.detector_alive(conf.site, "d1"), keys.detector_alive(conf.site, "d2")}
+    finally:
+        stop.set()
+        t.join(60)
+    assert "stopped (stopped)" in out.getvalue()
+    assert not procs.SPAWN.active_children()
