@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 default_conf: dict[str, Any] = {
     "preset": "default",  # Pipeline preset: default | paper
     "backend": None,  # keypoint backend name; None = the preset's
-    "pipeline": {},  # extra Pipeline settings (merged by the pipeline's own default_conf)
+    "pipeline": None,  # extra Pipeline settings dict (merged by the pipeline's own default_conf)
     "max_distance": 1.0,  # m, reference selection limit (the paper's d)
     "max_angle_deg": 30.0,  # degrees between optical axes (the paper's o)
     "pose_max_gap": 1.0,  # s, widest gap in the trajectory a frame's pose may be interpolated across

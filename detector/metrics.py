@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 IOU_THRESHOLD = 0.3
 COVER_THRESHOLD = 0.5  # tolerant rule: the prediction covers ≥ 50 % of the GT box …
@@ -83,6 +82,8 @@ def one_to_one(score: np.ndarray, admissible: np.ndarray) -> list[tuple[int, int
     if score.size == 0 or not admissible.any():
         return []
     cost = np.where(admissible, -score, 1e6)
+    from scipy.optimize import linear_sum_assignment  # here: `fleetwatch --help` imports this module
+
     rows, cols = linear_sum_assignment(cost)
     return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if admissible[r, c]]
 

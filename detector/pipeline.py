@@ -21,6 +21,30 @@ Our default (preset ``default``) keeps that skeleton and fixes what failed on re
 - the symmetric pass for removed objects: unmatched *reference* points mapped through H count as
   support too, and a changed component whose reference side stands out from its surroundings (colour
   histograms) while the query side does not is ``missing``;
+- the nested pass: one changed component often holds two objects — a new one standing where a removed
+  one was (replaced, moved onto), or a removed one behind an added one. After the component's own kind
+  is decided, the *other* side's image (reference for an added region, query for a missing one) is
+  searched for pixels whose colour is ≥ ``nested_ratio`` × likelier inside the component than in the
+  ring around it (the background, the same in both images); each such blob with ≥ ``nested_min_points``
+  unmatched keypoints of that side, a box ≥ ``nested_min_frac`` of the component's and not a duplicate
+  (IoU ≤ ``nested_iou``) is a region of its own; a removed blob must also lie ≥ ``nested_outside``
+  outside the new object's own foreign pixels (background the new object merely hides lies inside
+  it). The ring is wide (``nested_ring``, 50 full-res px) so that hidden or revealed background is
+  rarely "foreign" (the 7 px ring of ``_added_or_missing``: 7 instead of 4 false positives on 24
+  single-object generated pairs). Splitting the component's *own* side as well (``nested_same``)
+  fragmented single multi-coloured objects into false positives (sim office dev set, SIFT: F1 .597 →
+  .55), so it is off. Measured with this and the sliver rule below (xfeat-lighterglue, 30 frames
+  each, dev sets that are not the benchmark: ``fleetwatch sim export --site S --seed N --queries 1
+  --frames 60|40 --nuisances mild``): F1 warehouse seed 12 .472 → .595, office seed 11 .667 → .697,
+  plant seed 13 .765 → .800 (recall .342/.543/.645 → .495/.674/.744), no false alarm on change-free
+  frames; generated "replaced" pairs (``detector.synth``, SIFT, 12 pairs) one-to-one hits 12 → 19 of
+  24, at 3 false positives on 24 single added/removed pairs (none before). Sim benchmark (office seed
+  1, 2 queries, 40 frames): F1 .562 → .584 with xfeat-lighterglue (P .829 → .702, R .425 → .500),
+  .571 → .600 with SIFT (P .872 → .780, R .425 → .487). The price is precision: some blobs duplicate
+  an object that is already paired, or are background a removed object revealed;
+- a changed component spanning ≥ 90 % of the frame's height and ≥ ``max_sliver`` × taller than wide is
+  dropped: a wall corner or door frame seen with parallax (dev sets: 3 fewer false positives, 1 fewer
+  hit; no change on the benchmark);
 - no segmenter by default: on generated pairs the class-agnostic segments fragment objects and every
   fragment passing the rule became a false positive (see ``detector.segment``); a segmenter can be
   set, and its instances must then pass the same photometric check.
@@ -84,13 +108,15 @@ DEFAULT_CONF: dict[str, Any] = {
         "close": 7,  # morphological closing of the change mask, working-scale px
         "min_points": 3,  # a component needs this many unmatched keypoints (NOTES: ≥ 3)
         "verify": 0.3,  # a segment / cluster is kept when its mean change exceeds this
-        "box_shrink": 0,  # region boxes move in by this many working-scale px (the window's bleed)
-        "nested": True,  # look for objects added inside a missing region (their own regions)
-        "nested_ratio": 4.0,  # a colour this many times likelier inside than in the ring is foreign
-        "nested_min_frac": 0.16,  # a nested blob's box is at least this share of its component's box
-        "nested_min_points": 3,  # unmatched keypoints of its side a nested blob needs
+        "max_sliver": 5,  # drop full-height regions this many times taller than wide (0 = keep them)
+        "nested": True,  # look for a second object inside a changed component (see the module docstring)
+        "nested_ratio": 3.0,  # a colour this many times likelier inside than in the ring is foreign
+        "nested_min_frac": 0.04,  # a nested blob's box is at least this share of its component's box
+        "nested_min_points": 6,  # unmatched keypoints of its side a nested blob needs
+        "nested_ring": 25,  # width of the background ring around a component, working-scale px
+        "nested_outside": 0.3,  # share of a nested removed blob outside the new object's pixels
         "nested_same": False,  # also split the component's own side (False: only the other side)
-        "nested_iou": 0.5,  # a nested blob whose box overlaps a reported one more than this is the same
+        "nested_iou": 0.8,  # a nested blob whose box overlaps a reported one more than this is the same
     },
 }
 
@@ -167,7 +193,8 @@ def _check_conf(c: dict[str, Any]) -> None:
         if not (num(p[k]) and 0 <= p[k] <= 1):
             raise ConfigError(f"pipeline: photometric.{k} must be in [0, 1], got {p[k]!r}")
     for k in ("noise", "min_area", "min_points", "search", "chroma", "min_brightness", "verify_search", "close",
-              "nested_ratio", "nested_min_frac", "nested_iou", "nested_min_points", "box_shrink"):
+              "nested_ratio", "nested_min_frac", "nested_iou", "nested_min_points",
+              "max_sliver", "nested_ring"):
         if not (num(p[k]) and p[k] >= 0):
             raise ConfigError(f"pipeline: photometric.{k} must be a number ≥ 0, got {p[k]!r}")
     for k in ("nested", "nested_same"):
@@ -746,9 +773,12 @@ class Pipeline:
             if area > c["max_region_frac"] * ov_area:
                 out += self._split(comp, ch, unm, r_unm, scale_pts, eps_cap, matched)
                 continue
-            box = self._scaled_box(comp, sx, sy, query.shape, float(p["box_shrink"]))
+            box = self._scaled_box(comp, sx, sy, query.shape)
             if any(_iou(box, b) > 0.5 for b in taken_boxes):
                 continue  # already reported as a segment
+            bh, bw = box[3] - box[1], box[2] - box[0]
+            if p["max_sliver"] and bh >= 0.9 * query.shape[0] and bh >= p["max_sliver"] * bw:
+                continue  # a full-height sliver: a wall corner or door frame seen with parallax
             if p["verify_search"] > p["search"] and self._verified(comp, small) < p["verify"]:
                 continue  # parallax or repetitive texture, not an object
             kind = self._added_or_missing(comp, small, n_u, n_r)
@@ -759,15 +789,8 @@ class Pipeline:
         return out
 
     @staticmethod
-    def _scaled_box(comp: np.ndarray, sx: float, sy: float, shape: tuple[int, ...], shrink: float = 0.0
-                    ) -> tuple[int, int, int, int]:
-        """The full-resolution box of a working-scale mask, each side moved in by ``shrink`` working px
-        (the change map's window lets a change bleed past the object's outline) except at the border."""
+    def _scaled_box(comp: np.ndarray, sx: float, sy: float, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
         x0, y0, x1, y1 = _box(comp)
-        hs, ws = comp.shape
-        if shrink > 0 and x1 - x0 > 4 * shrink and y1 - y0 > 4 * shrink:
-            x0, y0 = x0 + (shrink if x0 > 0 else 0), y0 + (shrink if y0 > 0 else 0)
-            x1, y1 = x1 - (shrink if x1 < ws else 0), y1 - (shrink if y1 < hs else 0)
         h, w = shape[:2]
         return (max(0, int(np.floor(x0 / sx))), max(0, int(np.floor(y0 / sy))),
                 min(w, int(np.ceil(x1 / sx))), min(h, int(np.ceil(y1 / sy))))
@@ -800,7 +823,8 @@ class Pipeline:
         """Pixels of ``comp`` whose colour (``lab``, one side's Lab image) is rare in the ring around it
         (the background, the same in both images) and frequent inside: that side's foreign object(s)."""
         p = self.conf["photometric"]
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15))
+        r = int(p["nested_ring"])
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         ring = (cv2.dilate(comp.astype(np.uint8), k) > 0) & ~comp & valid
         if ring.sum() < 20:
             return np.zeros_like(comp)
@@ -834,6 +858,10 @@ class Pipeline:
             if kind == primary and not p["nested_same"]:
                 continue
             fg = self._foreign(comp, lab, small["valid"]).astype(np.uint8)
+            if kind == "missing" and p["nested_outside"] > 0:
+                # a removed thing behind the new one shows where the new one is not; the background
+                # the new object merely hides lies inside it
+                own = self._foreign(comp, small["lab_q"], small["valid"])
             n, lab_fg, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
             if n <= 1:
                 continue
@@ -843,6 +871,8 @@ class Pipeline:
                 if area / (sx * sy) < p["min_area"] or nu[i] < p["nested_min_points"]:
                     continue
                 m = lab_fg == i
+                if kind == "missing" and p["nested_outside"] > 0 and float((~own[m]).mean()) < p["nested_outside"]:
+                    continue
                 b = self._scaled_box(m, sx, sy, shape)
                 if _area(b) < p["nested_min_frac"] * _area(box) or any(_iou(b, o) > p["nested_iou"] for o in boxes):
                     continue

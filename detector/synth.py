@@ -19,7 +19,7 @@ import cv2
 import msgspec
 import numpy as np
 
-ChangeKind = Literal["none", "added", "removed"]
+ChangeKind = Literal["none", "added", "removed", "replaced"]
 
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "gravel", "coins", "cat")
 """scikit-image photos bundled with the package (no download)."""
@@ -31,7 +31,7 @@ class SynthPair(msgspec.Struct):
     ref: np.ndarray  # H×W×3 uint8 BGR
     query: np.ndarray  # H×W×3 uint8 BGR
     masks: list[np.ndarray]  # bool H×W per change, query pixels
-    kinds: list[str]  # "added" | "removed" per mask
+    kinds: list[str]  # "added" | "removed" per mask (a "replaced" pair has one of each)
     homography: np.ndarray  # float64 3×3, ref → query
 
     def boxes(self) -> list[tuple[int, int, int, int]]:
@@ -129,6 +129,16 @@ def _lighting(img: np.ndarray, rng: np.random.Generator, strength: float, noise:
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
+def _paint_into(canvas: np.ndarray, obj_img: np.ndarray, mask_q: np.ndarray, to_canvas: np.ndarray) -> np.ndarray:
+    """A copy of ``canvas`` with ``obj_img`` (query pixels, where ``mask_q``) painted where it maps."""
+    size = (canvas.shape[1], canvas.shape[0])
+    warped = cv2.warpPerspective(obj_img, to_canvas, size, flags=cv2.INTER_LINEAR)
+    wmask = cv2.warpPerspective(mask_q.astype(np.uint8), to_canvas, size, flags=cv2.INTER_NEAREST)
+    out = canvas.copy()
+    out[wmask > 0] = warped[wmask > 0]
+    return out
+
+
 def make_pair(
     kind: ChangeKind = "added",
     *,
@@ -146,10 +156,12 @@ def make_pair(
     ``scene``: a name from ``PHOTOS`` or ``"procedural"``; ``size``: (w, h) of both images; ``motion``,
     ``lighting``: 0 = none, 1 = typical robot revisit; ``noise``: sensor noise σ in grey levels;
     ``object_size``: object's longer side as a share of the image width; ``object_source``: a photo
-    to cut the object from, or None for a procedural texture.
+    to cut the object from, or None for a procedural texture. ``replaced``: the query's new object stands
+    half an object off from where the reference showed a different one (masks: added, then removed —
+    the removed one's mask is its place not hidden by the new object).
     """
-    if kind not in ("none", "added", "removed"):
-        raise ValueError(f"kind must be 'none', 'added' or 'removed', got {kind!r}")
+    if kind not in ("none", "added", "removed", "replaced"):
+        raise ValueError(f"kind must be 'none', 'added', 'removed' or 'replaced', got {kind!r}")
     w, h = size
     rng = np.random.default_rng(seed)
     canvas_size = (int(w * 1.5), int(h * 1.5))
@@ -173,6 +185,16 @@ def make_pair(
         qy = int(rng.integers(int(0.2 * h), max(int(0.2 * h) + 1, int(0.8 * h) - oh)))
         obj_mask_q = np.zeros((h, w), bool)
         obj_mask_q[qy : qy + oh, qx : qx + ow] = pmask
+        if kind == "replaced":
+            # the reference's object is a different one, half an object off: B now stands partly where A was
+            a_patch, a_mask = _object((ow, oh), rng, None if object_source is not None else "coffee")
+            ax = min(w - ow, qx + ow // 2)
+            a_mask_q = np.zeros((h, w), bool)
+            a_mask_q[qy : qy + oh, ax : ax + ow] = a_mask
+            obj_img = np.zeros((h, w, 3), np.uint8)
+            obj_img[qy : qy + oh, ax : ax + ow] = a_patch
+            ref_canvas = _paint_into(canvas, obj_img, a_mask_q, np.linalg.inv(crop) @ np.linalg.inv(h_q))
+            a_mask_q &= ~obj_mask_q  # B occludes A's place where they overlap
         if kind == "removed":
             # paint the object into the canvas where the query's patch maps, so only the reference has it
             to_canvas = np.linalg.inv(crop) @ np.linalg.inv(h_q)
@@ -184,7 +206,7 @@ def make_pair(
             ref_canvas[wmask > 0] = warped[wmask > 0]
     ref = cv2.warpPerspective(ref_canvas, crop, size, flags=cv2.INTER_LINEAR)
     query = cv2.warpPerspective(canvas, h_q @ crop, size, flags=cv2.INTER_LINEAR)
-    if kind == "added":
+    if kind in ("added", "replaced"):
         roi = query[qy : qy + oh, qx : qx + ow]
         roi[pmask] = patch[pmask]
         # soften the pasted edge a little (a real object's edge is not a cut-out step)
@@ -195,7 +217,10 @@ def make_pair(
         query[edge > 0] = blurred[edge > 0]
     if obj_mask_q is not None:
         masks.append(obj_mask_q)
-        kinds.append(kind)
+        kinds.append("added" if kind == "replaced" else kind)
+    if kind == "replaced":
+        masks.append(a_mask_q)
+        kinds.append("removed")
     ref = _lighting(ref, rng, 0.0, noise)
     query = _lighting(query, rng, lighting, noise)
     return SynthPair(ref=ref, query=query, masks=masks, kinds=kinds, homography=h_q)

@@ -91,6 +91,30 @@ def test_removed_object_reported_missing(sift_pipe, scene, seed):
     assert iou >= 0.5 and kind == "missing", r.regions
 
 
+def _paired(report: Report, boxes) -> int:
+    """How many of ``boxes`` pair one-to-one with a region at IoU ≥ 0.3 (the evaluation's rule)."""
+    from scipy.optimize import linear_sum_assignment
+
+    if not report.regions:
+        return 0
+    m = np.array([[box_iou(r.bbox, b) for r in report.regions] for b in boxes])
+    rows, cols = linear_sum_assignment(-m)
+    return int((m[rows, cols] >= 0.3).sum())
+
+
+@pytest.mark.parametrize("scene,seed", [("astronaut", 0), ("chelsea", 1), ("procedural", 2)])
+def test_replaced_object_yields_two_regions(sift_pipe, scene, seed):
+    """A new object standing half on the place of a removed one merges with it into one changed area;
+    the nested pass still reports both, each with its own box (one region would pair with one only)."""
+    p = make_pair("replaced", scene=scene, seed=seed)  # 640×480: the nested blobs need a few keypoints
+    assert p.kinds == ["added", "removed"]
+    r = sift_pipe.compare(p.ref, p.query)
+    assert r.status == "ok", r.reason
+    assert _paired(r, p.boxes()) == 2, (r.regions, p.boxes())
+    flat = Pipeline("default", conf={"photometric": {"nested": False}}, backend=sift_pipe.backend)
+    assert _paired(flat.compare(p.ref, p.query), p.boxes()) <= 1
+
+
 def test_paper_preset_runs_the_papers_steps():
     pipe = Pipeline("paper", backend="sift")
     assert pipe.conf["overlap"] == "bbox" and pipe.conf["margin"] == 1 and pipe.conf["min_pts"] == 5
