@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import re
 import resource
 import sys
 import time
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from detector.metrics import DEFINITIONS, FrameScore, score_frame, summarize
+from detector.report import reason_class
 from fleet.conf import merge_conf
 from fleet.dataset import Dataset, DatasetError, GroundTruth, Problem, Run, load_dataset
 
@@ -156,11 +156,6 @@ def build_jobs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[Job], list[Probl
                     job.selection = {"reference": float(j), "distance_m": c.distance, "angle_deg": c.angle_deg}
             jobs.append(job)
     return jobs, problems, dict(counts)
-
-
-def _reason_class(reason: str) -> str:
-    """A reason with its counts replaced by ``n`` ("too few matches (8 < 12)" → "(n < n)"), to group them."""
-    return re.sub(r"(?<![=.\d])\d+(?![.\d])", "n", reason)
 
 
 def _img(path: Path) -> np.ndarray:
@@ -346,7 +341,7 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
                 timings[k].append(float(v))
             rec["status"], rec["reason"] = report.status, report.reason
             if report.status != "ok":
-                reasons[f"pipeline: {_reason_class(report.reason)}"] += 1
+                reasons[f"pipeline: {reason_class(report.reason)}"] += 1
             if job.frame in subset_ids:
                 subset.append((job, gt, size, ref_feats, q_feats, ref_img, query))
         regions = list(report.regions) if report is not None and report.status == "ok" else []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from typing import Literal
 
 import msgspec
@@ -54,3 +55,8 @@ class Report(msgspec.Struct):
 def cannot_compare(reason: str, **fields) -> Report:
     """A report that says why no comparison was possible — never a silent "no anomaly"."""
     return Report(status="cannot_compare", reason=reason, **fields)
+
+
+def reason_class(reason: str) -> str:
+    """A reason with its numbers replaced by ``n`` ("too few matches (8 < 12)" → "(n < n)"), to group them."""
+    return re.sub(r"(?<![\w.])\d+(\.\d+)?(e[+-]?\d+)?(?![\w.])", "n", reason)

@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 
+from detector.report import reason_class
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import CameraConf, FleetConfig
 
@@ -178,7 +179,7 @@ class DetectorService:
         self.members: set[str] = {detector_id}
         self.reported: dict[tuple[str, str], deque] = {k: deque(maxlen=256) for k in self.cams}
         self.pipeline_factory = pipeline_factory or self._default_pipeline
-        self.deltas: dict[str, float] = {}
+        self.deltas: dict[tuple[str, str], float] = {}  # (robot_id, camera) -> Δ in use
         self._reasons: dict[str, int] = {}
         self._publishers: dict[tuple[str, str], Any] = {}
         self._pub_lock = threading.Lock()
@@ -200,7 +201,9 @@ class DetectorService:
         if robot_id in self.stats:
             st = self.stats[robot_id]
             setattr(st, counter, getattr(st, counter) + 1)
-        key = reason.split(":")[0]
+        key = reason_class(reason)[:120]  # numbers (seq, stamps, counts) out: one key per kind of problem
+        if key not in self._reasons and len(self._reasons) >= 1024:
+            self._reasons.clear()  # bounded: at worst a reason is logged at WARNING once more
         n = self._reasons[key] = self._reasons.get(key, 0) + 1
         if n == 1 or n % 100 == 0:
             log.warning("%s: %s (%d× so far)", self.id, reason, n)
@@ -522,7 +525,8 @@ class DetectorService:
         delta, why = self._delta(cam, reply.delta, pipeline)
         if delta is None:
             return fail(why, camera_pose=pose)
-        self.deltas[frame.camera] = delta
+        with self.cv:
+            self.deltas[(frame.robot_id, frame.camera)] = delta
 
         def compare(kf: Any) -> Any:
             ref = self._reference_image(kf)
@@ -614,7 +618,8 @@ class DetectorService:
                 self.publish(rep, item)
             except Exception:  # noqa: BLE001
                 log.exception("%s: publishing a report failed", self.id)
-            self._frame_s.append(time.perf_counter() - t0)
+            with self.cv:  # read under the lock by the hand-over grace in _reassign
+                self._frame_s.append(time.perf_counter() - t0)
 
     def publish_stats(self) -> None:
         import zenoh
@@ -622,16 +627,19 @@ class DetectorService:
         from fleet import bus, keys, messages
 
         now = time.monotonic()
-        for rid in sorted(self.owned):
+        with self.cv:
+            owned = sorted(self.owned)
+        for rid in owned:
             st = self.stats[rid]
             with self.cv:
                 lat = np.asarray(st.latencies, dtype=np.float64)
                 recent = [t for t in st.done_times if now - t <= 10.0]
+                deltas = {c: d for (r, c), d in self.deltas.items() if r == rid}
             fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 2 and recent[-1] > recent[0] else 0.0
             msg = messages.Stats(rid, self.id, time.time(), float(fps),
                                  float(np.percentile(lat, 50)) if len(lat) else 0.0,
                                  float(np.percentile(lat, 95)) if len(lat) else 0.0,
-                                 st.frames, st.reports, st.drops, st.errors, st.cannot_compare, dict(self.deltas))
+                                 st.frames, st.reports, st.drops, st.errors, st.cannot_compare, deltas)
             self.session.put(keys.stats(self.conf.site, rid), zenoh.ZBytes(messages.encode(msg)),
                              encoding=zenoh.Encoding(bus.MSGPACK))
 

@@ -7,6 +7,7 @@ checked by the component's own ``default_conf`` merge, which lists the valid key
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -121,8 +122,21 @@ def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
         seen.add(r.robot_id)
         if not r.cameras:
             raise ConfigError(f"{source}: robots[{i}].cameras is empty; expected at least one camera")
+        if not r.pose_rate_hz > 0:
+            raise ConfigError(f"{source}: robots[{i}].pose_rate_hz = {r.pose_rate_hz!r}; expected > 0")
+        names: set[str] = set()
         for j, c in enumerate(r.cameras):
-            keys.check_chunk(c.name, f"{source}: robots[{i}].cameras[{j}].name")
+            where = f"{source}: robots[{i}].cameras[{j}]"
+            keys.check_chunk(c.name, f"{where}.name")
+            if c.name in names:
+                raise ConfigError(f"{where}.name {c.name!r} appears twice for robot {r.robot_id!r}")
+            names.add(c.name)
+            if not c.rate_hz > 0:
+                raise ConfigError(f"{where}.rate_hz = {c.rate_hz!r}; expected > 0")
+            ext = c.extrinsics
+            values = [*ext.position, *ext.orientation]
+            if not all(math.isfinite(v) for v in values) or math.hypot(*ext.orientation) < 1e-9:
+                raise ConfigError(f"{where}.extrinsics = {ext}: non-finite value or zero quaternion")
             k = c.intrinsics
             if k.width <= 0 or k.height <= 0 or k.fx <= 0 or k.fy <= 0:
                 raise ConfigError(

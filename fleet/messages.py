@@ -7,6 +7,7 @@ A decoder that meets a newer ``schema`` rejects the message with a clear error i
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Literal
 
@@ -143,6 +144,10 @@ def decode(data: bytes, typ: type):
         raise MessageError(f"malformed {getattr(typ, '__name__', typ)} message: {e}") from e
     if getattr(msg, "schema", SCHEMA_VERSION) > SCHEMA_VERSION:
         raise MessageError(f"schema {msg.schema} is newer than this build understands ({SCHEMA_VERSION})")
+    for name in msg.__struct_fields__:  # NaN/inf stamps or rates would poison recordings, JSON and sorting
+        v = getattr(msg, name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise MessageError(f"malformed {typ.__name__} message: {name} = {v!r} is not finite")
     return msg
 
 

@@ -230,6 +230,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration {args.duration!r}: expected a positive number of seconds")
+    from agents.sim import SITES
+
+    if args.sim_site not in SITES:
+        raise ConfigError(f"--sim-site {args.sim_site!r}: unknown simulated site (valid: {', '.join(sorted(SITES))})")
     conf = config.load(args.config)
     with stop_on_signals() as stop:
         return main(conf, stop, duration=args.duration, monitor=not args.no_monitor, sim_site=args.sim_site,

@@ -517,7 +517,12 @@ def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
             raise ApiError(HTTPStatus.NOT_FOUND, f"no API endpoint {self.path!r}")
 
         def _post(self, parts: list[str]) -> None:
-            length = int(self.headers.get("Content-Length") or 0)
+            try:
+                length = int(self.headers.get("Content-Length") or 0)
+            except ValueError:
+                raise ApiError(HTTPStatus.BAD_REQUEST, "Content-Length is not a number") from None
+            if length < 0:
+                raise ApiError(HTTPStatus.BAD_REQUEST, f"Content-Length {length} is negative")
             if length > 65536:
                 raise ApiError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "request body over 64 KiB")
             raw = self.rfile.read(length) if length else b""

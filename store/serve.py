@@ -26,6 +26,7 @@ import argparse
 import hashlib
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -209,9 +210,18 @@ class ReferenceStore:
                     pipe, _fingerprint(pipe, self.conf.detector.preset, self.conf.detector.pipeline))
             return st
 
-    def _cache_path(self, run: str, st: _BackendState, what: str) -> Path:
+    def _cache_path(self, run: str, st: _BackendState, what: str, runs: list[str] | None = None) -> Path:
+        """Cache file beside ``run``, named by backend settings *and* the runs' identity (size, mtime), so a
+        re-recorded run or an added run never serves stale features or a stale Δ."""
         ext = "json" if what == "calib" else "msgpack"
-        return Path(f"{run}.{what}-{st.pipeline.backend.name}-{st.fingerprint}.{ext}")
+        h = hashlib.sha1()
+        for r in sorted(runs or [run]):
+            try:
+                stat = os.stat(r)
+                h.update(f"{r}:{stat.st_size}:{stat.st_mtime_ns};".encode())
+            except OSError:
+                h.update(f"{r}:missing;".encode())
+        return Path(f"{run}.{what}-{st.pipeline.backend.name}-{st.fingerprint}-{h.hexdigest()[:8]}.{ext}")
 
     def _load_cache(self, st: _BackendState, run: str) -> None:
         if run in st.loaded_runs or not run or not self.serve_conf["cache"]:
@@ -281,7 +291,7 @@ class ReferenceStore:
         if not frames:
             return None
         runs = sorted({f.run for f in frames if f.run})
-        cpath = self._cache_path(runs[0], st, "calib") if runs and self.serve_conf["cache"] else None
+        cpath = self._cache_path(runs[0], st, "calib", runs) if runs and self.serve_conf["cache"] else None
         if cpath is not None and cpath.is_file():
             try:
                 from detector.calibrate import Calibration
@@ -512,7 +522,7 @@ class _Recorder:
     def __init__(self, conf: FleetConfig, session: Any) -> None:
         from store.mcap_io import RunWriter
 
-        self.path = conf.path(conf.store.root) / time.strftime("anomalies-%Y%m%d-%H%M%S.mcap")
+        self.path = conf.path(conf.store.root) / (time.strftime("anomalies-%Y%m%d-%H%M%S") + f"-{os.getpid()}.mcap")
         self.writer = RunWriter(self.path, metadata={"kind": "anomalies", "site": conf.site})
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, args=(session, conf.site), name="store-recorder",

@@ -47,6 +47,11 @@ def test_defaults_fill_in():
         (GOOD.replace('robot_id = "r1"', 'robot_id = "r/1"'), r"robot_id 'r/1' is not a valid key chunk"),
         (GOOD.replace("fx = 500.0", "fx = 0.0"), r"non-positive"),
         ("site = [", "not valid TOML"),
+        (GOOD + "  extrinsics = { orientation = [0.0, 0.0, 0.0, 0.0] }\n",
+         r"cameras\[0\].extrinsics = .*zero quaternion"),
+        (GOOD.replace('name = "front"', 'name = "front"\n  rate_hz = 0.0'),
+         r"cameras\[0\].rate_hz = 0.0; expected > 0"),
+        (GOOD + GOOD.split('robot_id = "r1"')[1], "cameras\\[1\\].name 'front' appears twice"),
         (GOOD + GOOD.split("site = \"s1\"")[1], "appears twice"),
     ],
 )

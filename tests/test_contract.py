@@ -60,6 +60,8 @@ def test_decode_rejects_garbage_wrong_type_and_newer_schema():
     newer = messages.PoseMsg("r1", 0.0, 1, Pose(), schema=messages.SCHEMA_VERSION + 1)
     with pytest.raises(messages.MessageError, match="newer"):
         messages.decode(messages.encode(newer), messages.PoseMsg)
+    with pytest.raises(messages.MessageError, match="stamp = nan is not finite"):
+        messages.decode(messages.encode(messages.PoseMsg("r1", float("nan"), 1, Pose())), messages.PoseMsg)
 
 
 def test_attachment_round_trip():

@@ -3,8 +3,6 @@ reported missing, and every unusable input answered with ``cannot_compare`` and 
 
 from __future__ import annotations
 
-import importlib.util
-
 import cv2
 import msgspec
 import numpy as np
@@ -33,8 +31,6 @@ def sift_pipe() -> Pipeline:
 
 @pytest.fixture(scope="module")
 def learned_pipe() -> Pipeline:
-    if importlib.util.find_spec("detector.learned") is None:
-        pytest.skip("detector/learned.py (H2's xfeat-lighterglue backend) does not exist yet")
     import torch
 
     torch.set_num_threads(1)
