@@ -177,6 +177,7 @@ class DetectorService:
         self.owned: set[str] = set(self.candidates) if self.static else set()
         self.pending: dict[str, float] = {}  # robot → monotonic time it becomes owned
         self.members: set[str] = {detector_id}
+        # (seq, stamp) of recently reported frames per camera: seq alone repeats when an agent restarts
         self.reported: dict[tuple[str, str], deque] = {k: deque(maxlen=256) for k in self.cams}
         self.pipeline_factory = pipeline_factory or self._default_pipeline
         self.deltas: dict[tuple[str, str], float] = {}  # (robot_id, camera) -> Δ in use
@@ -262,7 +263,7 @@ class DetectorService:
                         continue
                     done = set(self.reported[(rid, cname)])
                     for it in cam.backlog:
-                        if it.frame.seq not in done:
+                        if (it.frame.seq, it.frame.stamp) not in done:
                             cam.handover.append(it)
                             n += 1
                     cam.backlog.clear()
@@ -345,7 +346,7 @@ class DetectorService:
         key = (rep.robot_id, rep.camera)
         if key in self.reported:
             with self.cv:
-                self.reported[key].append(rep.seq)
+                self.reported[key].append((rep.seq, rep.stamp))
 
     # -- the work
     def _next(self) -> tuple[_Camera, _Item] | None:
@@ -364,7 +365,7 @@ class DetectorService:
                     cam, q = best
                     item = q.popleft()
                     if q is cam.handover:  # a hand-over frame counts as received now…
-                        if item.frame.seq in self.reported[(cam.robot_id, cam.conf.name)]:
+                        if (item.frame.seq, item.frame.stamp) in self.reported[(cam.robot_id, cam.conf.name)]:
                             continue  # …unless the previous owner's report arrived meanwhile
                         self.stats[cam.robot_id].frames += 1
                     return cam, item
@@ -594,7 +595,7 @@ class DetectorService:
             st.reports += 1
             st.latencies.append(rep.latency_ms)
             st.done_times.append(time.monotonic())
-            self.reported[k].append(rep.seq)
+            self.reported[k].append((rep.seq, rep.stamp))
 
     def _worker(self, pipeline: Any) -> None:
         while True:
