@@ -89,16 +89,18 @@ def export_dataset(site: str, seed: int, out: str | Path, queries: int = 2, fram
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: directory exists and is not empty; choose a new --out")
-    out.mkdir(parents=True, exist_ok=True)
     s = make_site(site, seed)
+    # every run is set up (cheap: frames render lazily) before anything is written, so a bad option leaves
+    # no half-written dataset behind
     ref = s.run("reference", seed=0, n_frames=frames, camera=camera, extrinsics=extrinsics)
+    qs = [s.run("query", seed=k + 1, n_frames=frames, changes=changes, nuisances=nuisances, camera=camera,
+                extrinsics=extrinsics) for k in range(queries)]
+    out.mkdir(parents=True, exist_ok=True)
     logger.info("writing reference run (%d frames)", len(ref))
     ref_poses = write_run(ref, out / "reference", with_gt=False)
     names, pairs = [], []
-    for k in range(queries):
+    for k, q in enumerate(qs):
         name = f"query_{k:02d}"
-        q = s.run("query", seed=k + 1, n_frames=frames, changes=changes, nuisances=nuisances, camera=camera,
-                  extrinsics=extrinsics)
         logger.info("writing %s (%d frames, %d changes)", name, len(q), len(q.changes))
         q_poses = write_run(q, out / name, with_gt=True)
         names.append(name)
