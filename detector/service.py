@@ -184,7 +184,16 @@ class DetectorService:
         self._reasons: dict[str, int] = {}
         self._publishers: dict[tuple[str, str], Any] = {}
         self._pub_lock = threading.Lock()
-        self._camera_delta: dict[str, float] = {}
+        self._camera_delta: dict[str, float] = {}  # calibration file -> Δ, read once at start
+        for cam in self.cams.values():
+            path = cam.conf.calibration
+            if path and path not in self._camera_delta:
+                from detector.calibrate import CalibrationError, load_calibration
+
+                try:
+                    self._camera_delta[path] = float(load_calibration(conf.path(path)).delta)
+                except CalibrationError as e:  # a bad file is a start-up error, not one failure per frame
+                    raise ConfigError(f"robot {cam.robot_id!r} camera {cam.conf.name!r}: {e}") from e
         self.session: Any = None
         self.stop_event: Any = threading.Event()
         self._frame_s: deque = deque(maxlen=20)  # recent per-frame processing times (hand-over grace)
@@ -407,12 +416,7 @@ class DetectorService:
         if d == "store" and store_delta is not None:
             return float(store_delta), ""
         if cam.conf.calibration:
-            key = cam.conf.calibration
-            if key not in self._camera_delta:
-                from detector.calibrate import load_calibration
-
-                self._camera_delta[key] = float(load_calibration(self.conf.path(key)).delta)
-            return self._camera_delta[key], ""
+            return self._camera_delta[cam.conf.calibration], ""
         if d == "config":
             return None, f"detector.delta = 'config' but camera {cam.conf.name!r} has no calibration file"
         from detector.calibrate import default_delta

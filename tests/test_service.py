@@ -200,6 +200,12 @@ def test_config_errors(router, write_fleet):
         service.DetectorService(conf, "bad/id")
     with pytest.raises(ConfigError, match="unknown setting 'nope'"):
         service.DetectorService(conf, "d1", service_conf={"nope": 1})
+    import msgspec
+
+    cam = msgspec.structs.replace(conf.robots[0].cameras[0], calibration="missing-calib.json")
+    bad = msgspec.structs.replace(conf, robots=[msgspec.structs.replace(conf.robots[0], cameras=[cam])])
+    with pytest.raises(ConfigError, match="robot 'r1' camera .*missing-calib.json"):
+        service.DetectorService(bad, "d1", ["r1"])
 
 
 def test_cli_config_errors_exit_non_zero(tmp_path, capsys):
