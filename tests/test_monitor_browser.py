@@ -120,13 +120,15 @@ def publish_patrol(session, robot: str, boxes, n: int, phase: float = 0.0, seq0:
     t0 = time.time()
     for i in range(n):
         base = syn.orbit(centre[0], centre[1], 4.0, i * 2.0, period=60.0, phase=phase)
-        session.put(keys.pose(SITE, robot), messages.encode(messages.PoseMsg(robot, t0 + i * 0.1, seq0 + i, base)))
+        pose = messages.PoseMsg(robot, t0 + i * 0.1, seq0 + i, base)
+        put_report(session, keys.pose(SITE, robot), messages.encode(pose))
         rep = syn.make_report(robot, "front", seq0 + i, t0 + i * 0.1, base, boxes)
         put_report(session, keys.anomalies(SITE, robot, "front"), messages.encode(rep))
 
 
 def put_report(session, key: str, data: bytes) -> None:
-    """Reports travel with congestion control BLOCK, as the detector service sends them (DROP loses bursts)."""
+    """Reports (and the test's poses) travel with congestion control BLOCK, as the detector service sends
+    reports and agents send poses (DROP loses bursts)."""
     import zenoh
 
     session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -160,7 +162,8 @@ def test_incidents_appear_live_and_repeated_sightings_merge(page, fleet):
     expect(cards.first).to_have_attribute("data-kind", "missing")  # newest first
     expect(page.get_by_test_id("map-incident")).to_have_count(2)
     expect(page.get_by_test_id("map-robot")).to_have_count(2)
-    expect(page.get_by_test_id("map-trajectory")).to_have_count(2)  # live trails, not just the last pose
+    # live trails, not just the last pose
+    expect(page.get_by_test_id("map-trajectory")).to_have_count(2, timeout=10_000)
     expect(page.get_by_test_id("count-open")).to_have_text("2")
     shot(page, "monitor-feed.png")
 
