@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from detector.evaluate import fmt, group_table
+
 ROOT = Path(__file__).resolve().parent.parent
 # site:nuisance preset[:seed] — three sites, mild and hard nuisances (warehouse seed 2: seed 1 has no object
 # the simulator can move in view of the path)
@@ -112,12 +114,6 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
     }
 
 
-def _f(v: Any, pct: bool = False) -> str:
-    if v is None:
-        return "–"
-    return f"{100 * v:.1f} %" if pct else f"{v:.3f}"
-
-
 def table(results: dict[str, dict[str, Any]], n_frames: int, command: str) -> str:
     lines = [f"Command: `{command}`", "",
              f"{n_frames} scored query frames pooled over all datasets; object-level scores are one-to-one box "
@@ -134,16 +130,16 @@ def table(results: dict[str, dict[str, Any]], n_frames: int, command: str) -> st
         trivial = trivial or r["trivial"]
         ms = "–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.0f}"
         lines.append(
-            f"| {label} | {r['backend']} | {_f(m['object']['precision'])} | {_f(m['object']['recall'])} | "
-            f"{_f(m['object']['f1'])} | {_f(m['frame_accuracy'], True)} | "
-            f"{_f(m['false_alarms_per_change_free_frame'])} | {_f(m['pixel']['iou'])} | {_f(m['tolerant']['f1'])} | "
+            f"| {label} | {r['backend']} | {fmt(m['object']['precision'])} | {fmt(m['object']['recall'])} | "
+            f"{fmt(m['object']['f1'])} | {fmt(m['frame_accuracy'], True)} | "
+            f"{fmt(m['false_alarms_per_change_free_frame'])} | {fmt(m['pixel']['iou'])} | {fmt(m['tolerant']['f1'])} | "
             f"{r['cannot_compare']} | {ms} | {r['peak_rss_mb']:.0f} |")
     if trivial:
         t = trivial
-        lines.append(f"| trivial: one full-frame box | – | {_f(t['object']['precision'])} | "
-                     f"{_f(t['object']['recall'])} | {_f(t['object']['f1'])} | {_f(t['frame_accuracy'], True)} | "
-                     f"{_f(t['false_alarms_per_change_free_frame'])} | {_f(t['pixel']['iou'])} | "
-                     f"{_f(t['tolerant']['f1'])} | – | – | – |")
+        lines.append(f"| trivial: one full-frame box | – | {fmt(t['object']['precision'])} | "
+                     f"{fmt(t['object']['recall'])} | {fmt(t['object']['f1'])} | {fmt(t['frame_accuracy'], True)} | "
+                     f"{fmt(t['false_alarms_per_change_free_frame'])} | {fmt(t['pixel']['iou'])} | "
+                     f"{fmt(t['tolerant']['f1'])} | – | – | – |")
     return "\n".join(lines)
 
 
@@ -154,18 +150,12 @@ def breakdown(label: str, r: dict[str, Any]) -> str:
     for title, key in (("kind", "recall_by_kind"), ("size (box area)", "recall_by_size"),
                        ("size label", "recall_by_size_label")):
         for k, v in m[key].items():
-            lines.append(f"| {title}: {k} | {_f(v['recall'])} | {v['n']} |")
-    lines += ["", "| group | frames | P | R | F1 | frame acc. | false alarms / change-free |",
-              "|---|---|---|---|---|---|---|"]
-    items = [(f"run {g}", v) for g, v in m.get("by_group", {}).items()]
-    items += [(f"{k} = {val}", v) for k, vals in m.get("by_tag", {}).items() for val, v in vals.items()]
-    for g, v in items:
-        lines.append(f"| {g} | {v['frames']} | {_f(v['precision'])} | {_f(v['recall'])} | {_f(v['f1'])} | "
-                     f"{_f(v['frame_accuracy'], True)} | {_f(v['false_alarms_per_change_free_frame'])} |")
+            lines.append(f"| {title}: {k} | {fmt(v['recall'])} | {v['n']} |")
+    lines += ["", *group_table(m)]
     lines += ["", "| dataset | Δ | Δ source | F1 | frames | cannot compare |", "|---|---|---|---|---|---|"]
     for name, d in r["per_dataset"].items():
         cc = "; ".join(f"{k}: {n}" for k, n in d["cannot_compare"].items()) or "0"
-        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {_f(d['f1'])} | {d['frames']} | {cc} |")
+        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {fmt(d['f1'])} | {d['frames']} | {cc} |")
     return "\n".join(lines)
 
 

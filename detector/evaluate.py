@@ -534,10 +534,23 @@ def _panels(out: Path, jobs: list[Job], records: list[dict[str, Any]], n: int, p
     return names
 
 
-def _f(v: Any, pct: bool = False) -> str:
+def fmt(v: Any, pct: bool = False) -> str:
+    """A metric for a markdown table: 3 decimals, or a percentage; ``–`` when undefined."""
     if v is None:
         return "–"
     return f"{100 * v:.1f} %" if pct else f"{v:.3f}"
+
+
+def group_table(m: dict[str, Any]) -> list[str]:
+    """Markdown rows of the scores by query run and by frame tag (report.md and the sim benchmark)."""
+    lines = ["| group | frames | P | R | F1 | frame acc. | false alarms / change-free |",
+             "|---|---|---|---|---|---|---|"]
+    items = [(f"run {g}", v) for g, v in m.get("by_group", {}).items()]
+    items += [(f"{k} = {val}", v) for k, vals in m.get("by_tag", {}).items() for val, v in vals.items()]
+    for g, v in items:
+        lines.append(f"| {g} | {v['frames']} | {fmt(v['precision'])} | {fmt(v['recall'])} | {fmt(v['f1'])} | "
+                     f"{fmt(v['frame_accuracy'], True)} | {fmt(v['false_alarms_per_change_free_frame'])} |")
+    return lines
 
 
 def render_report(r: dict[str, Any]) -> str:
@@ -576,7 +589,7 @@ def render_report(r: dict[str, Any]) -> str:
         ("tolerant F1", m["tolerant"]["f1"], c["tolerant"]["f1"], t["tolerant"]["f1"], False),
     ]
     for name, a, b, triv, pct in rows:
-        L.append(f"| {name} | {_f(a, pct)} | {_f(b, pct)} | {_f(triv, pct)} |")
+        L.append(f"| {name} | {fmt(a, pct)} | {fmt(b, pct)} | {fmt(triv, pct)} |")
     o = m["object"]
     L += ["", f"Counts: TP {o['tp']}, FP {o['fp']}, FN {o['fn']}; pixel score over {m['pixel']['frames']} frames "
           "with masks.", ""]
@@ -584,16 +597,9 @@ def render_report(r: dict[str, Any]) -> str:
     for title, key in (("kind", "recall_by_kind"), ("size (box area)", "recall_by_size"),
                        ("size label", "recall_by_size_label")):
         for k, v in m[key].items():
-            L.append(f"| {title}: {k} | {_f(v['recall'])} | {v['n']} |")
+            L.append(f"| {title}: {k} | {fmt(v['recall'])} | {v['n']} |")
     if m.get("by_group") or m.get("by_tag"):
-        L += ["", "## By query run and by frame tag", "",
-              "| group | frames | P | R | F1 | frame acc. | false alarms / change-free |",
-              "|---|---|---|---|---|---|---|"]
-        items = [(f"run {g}", v) for g, v in m.get("by_group", {}).items()]
-        items += [(f"{k} = {val}", v) for k, vals in m.get("by_tag", {}).items() for val, v in vals.items()]
-        for g, v in items:
-            L.append(f"| {g} | {v['frames']} | {_f(v['precision'])} | {_f(v['recall'])} | {_f(v['f1'])} | "
-                     f"{_f(v['frame_accuracy'], True)} | {_f(v['false_alarms_per_change_free_frame'])} |")
+        L += ["", "## By query run and by frame tag", "", *group_table(m)]
     L += ["", "## Frames that could not be compared", ""]
     if r["cannot_compare"]:
         L += ["| reason | frames |", "|---|---|"] + [f"| {k} | {v} |" for k, v in
@@ -608,8 +614,8 @@ def render_report(r: dict[str, Any]) -> str:
         L += ["", "## F1 vs Δ (subset, features reused)", "", "| Δ | P | R | F1 | frame acc. |",
               "|---|---|---|---|---|"]
         for row in r["delta_sweep"]:
-            L.append(f"| {row['delta']:.2f} | {_f(row['precision'])} | {_f(row['recall'])} | {_f(row['f1'])} | "
-                     f"{_f(row['frame_accuracy'], True)} |")
+            L.append(f"| {row['delta']:.2f} | {fmt(row['precision'])} | {fmt(row['recall'])} | {fmt(row['f1'])} | "
+                     f"{fmt(row['frame_accuracy'], True)} |")
         L += ["", "![F1 vs Δ](f1_vs_delta.png)"]
     L += ["", "![recall by kind](recall_by_kind.png) ![recall by size](recall_by_size.png)", ""]
     if r.get("panels"):
@@ -670,6 +676,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"{r['name']}: preset {r['preset']}, backend {r['backend']}, Δ={r['delta']:.2f}: "
           f"object P/R/F1 {m['object']['precision']:.3f}/{m['object']['recall']:.3f}/{m['object']['f1']:.3f}, "
           f"frame accuracy {100 * m['frame_accuracy']:.1f} %, false alarms/change-free frame "
-          f"{_f(m['false_alarms_per_change_free_frame'])}, cannot compare {m['cannot_compare_frames']}, "
+          f"{fmt(m['false_alarms_per_change_free_frame'])}, cannot compare {m['cannot_compare_frames']}, "
           f"problems {len(r['problems'])} → {out / 'report.md'}")
     return 0
