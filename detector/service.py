@@ -31,8 +31,9 @@ robots of a joining / leaving detector move. Hand-over, and the guarantee:
   backlog (``backlog_s`` seconds of frames), and it follows all reports on the bus (which frame seqs
   were reported);
 - a detector that *loses* a robot stops taking its live frames at once (a frame being processed is
-  finished and published); frames it was holding from an earlier hand-over are still processed (the new
-  owner may not have seen them: it may have joined after they were published);
+  finished and published); the frame waiting in its mailbox and frames it was holding from an earlier
+  hand-over are still processed (the new owner may not have seen them: it may have joined after they
+  were published);
 - a detector that *gains* a robot waits a grace period — ``handover_s``, or twice its own slowest recent
   frame if longer (the previous owner may be finishing one), at most ``backlog_s`` / 2 — then processes
   the backlog frames no detector reported (re-checked as each is taken), then the live stream.
@@ -243,9 +244,10 @@ class DetectorService:
         for r in lost:
             self.owned.discard(r)
             for (rid, _), cam in self.cams.items():
-                if rid == r:  # the live frame waiting goes back to the backlog: the new owner has it too.
-                    # Held hand-over frames stay and are still processed: they may predate the new owner.
-                    cam.backlog.extend(cam.mailbox)
+                if rid == r:  # the live frame waiting is finished here, like held hand-over frames: the
+                    # new owner may have joined after it was published (a restarted detector) and never
+                    # received it; if it holds it too, its grace + "already reported" check skips it.
+                    cam.handover.extend(cam.mailbox)
                     cam.mailbox.clear()
         for r in list(self.pending):
             if r not in mine:
