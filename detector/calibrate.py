@@ -86,27 +86,89 @@ def pair_scores(ref: Features, query: Features, matches, deltas: np.ndarray = DE
     return out
 
 
+FLAT_REL = 0.02
+"""A curve whose range (max − min) is below this share of its median level is flat: no knee. Adding or
+removing one match out of ~50 moves cv/mp by ~2 %, so a smaller range is below what the score can resolve."""
+
+DIP_REL = 0.1
+"""A start that falls by more than this share of the curve's minimum is not part of the paper's curve: it is
+a backend whose Δ = 0 keeps every wrong match (SIFT's ``1 − ratio``); the knee is then sought from the
+minimum on, and the calibration says so. The paper's own curves dip by at most 2.7 % (searched whole)."""
+
+NOISE_SE = 2.0
+"""With per-pair scores: a curve whose range is below this many standard errors of the mean (over pairs,
+averaged over Δ) is noise, not a bend."""
+
+
+def curve_shape(curve: Sequence[float], rows: np.ndarray | None = None) -> str:
+    """Why the curve cannot hold a knee (``""`` when it can): too short, flat, noisy or not rising.
+
+    ``rows`` (pairs × Δ, NaN where a pair had too few matches) gives the noise level; without it only the
+    relative range is checked.
+    """
+    y = np.asarray(curve, float)
+    y = y[np.isfinite(y)]
+    if len(y) < 3:
+        return f"the score curve has {len(y)} defined point(s) (need 3)"
+    level = float(np.median(np.abs(y)))
+    span = float(y.max() - y.min())
+    if level <= 0 or span <= FLAT_REL * level:
+        return f"the score curve is flat (range {span:.3g} ≤ {FLAT_REL:.0%} of its level {level:.3g})"
+    if rows is not None and len(rows) >= 2:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            n = np.isfinite(rows).sum(axis=0)
+            se = np.nanstd(rows, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1))
+        se = se[(n >= 2) & np.isfinite(se)]
+        if len(se) and span <= NOISE_SE * float(se.mean()):
+            return (f"the score curve is noise (range {span:.3g} ≤ {NOISE_SE:g} standard errors "
+                    f"{float(se.mean()):.3g} over pairs)")
+    y = y[search_start(y):]
+    if len(y) < 3:
+        return "the score curve does not rise (fewer than 3 points after its falling start)"
+    if y[-1] <= y[0] + FLAT_REL * level:
+        return "the score curve does not rise (its end is not above its start)"
+    return ""
+
+
+def search_start(curve: Sequence[float]) -> int:
+    """Index where the knee search starts: 0, or the minimum when the curve first falls by > ``DIP_REL``."""
+    y = np.asarray(curve, float)
+    if not len(y) or not np.isfinite(y).all():
+        raise CalibrationError("search_start needs a curve of finite values")
+    low = int(np.argmin(y))
+    return low if y[:low + 1].max() > (1 + DIP_REL) * y[low] else 0
+
+
 def find_knee(deltas: Sequence[float], curve: Sequence[float]) -> float | None:
-    """The Δ where the increasing convex curve bends (kneed), or None when it has no knee."""
+    """The Δ where the rising curve bends (Kneedle over the whole sweep), or None.
+
+    Kneedle exactly as the paper uses it: ``kneed.KneeLocator(curve="convex", direction="increasing",
+    online=False)`` with kneed's defaults (S = 1, ``interp1d``), over every defined point of the sweep.
+    - ``convex``/``increasing``: cv/mp rises slowly while Δ only removes wrong matches, then steeply once
+      it removes the true ones and mp collapses; the knee is where the steep part begins.
+    - ``online=False``: the *first* knee, where the rise begins. Online mode may move the knee to a later
+      bend made of the last few matches. (On the paper's three published curves both give 0.6 / 0.5 / 0.5,
+      ``tests/test_calibrate.py``; searching only between the curve's minimum and maximum gave 0.7 for the
+      third.)
+    A falling start of more than ``DIP_REL`` is skipped (``search_start``). Curves that cannot hold a
+    knee (``curve_shape``) give None.
+    """
     from kneed import KneeLocator
 
     x = np.asarray(deltas, float)
     y = np.asarray(curve, float)
+    if len(x) != len(y):
+        raise CalibrationError(f"{len(x)} Δ values but {len(y)} curve values")
     ok = np.isfinite(y)
     x, y = x[ok], y[ok]
-    if len(x) < 3:
+    if curve_shape(y):
         return None
-    # The knee is sought on the rising part, from the minimum to the maximum: before its minimum the curve
-    # can fall (wrong matches go first and cv drops faster than mp), and past its maximum it is made of a
-    # handful of matches whose cv says nothing.
-    low = int(np.argmin(y))
-    top = low + int(np.argmax(y[low:]))
-    x, y = x[low : top + 1], y[low : top + 1]
-    if len(x) < 3 or y[-1] - y[0] <= 1e-9 * max(abs(float(y[-1])), 1e-30):
-        return None  # not increasing: no bend to find
+    k0 = search_start(y)
+    x, y = x[k0:], y[k0:]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # kneed warns "no knee/elbow found"; we report it ourselves
-        knee = KneeLocator(x, y, curve="convex", direction="increasing").knee
+        knee = KneeLocator(x, y, curve="convex", direction="increasing", online=False).knee
     return None if knee is None else float(np.round(knee, 3))
 
 
@@ -155,9 +217,11 @@ def calibrate(
         hi = np.nanmax(arr, axis=0)
     delta = None
     if not fallback:
-        delta = find_knee(deltas, curve)
-        if delta is None:
-            fallback = "the score curve has no knee (flat or not convex)"
+        fallback = curve_shape(curve, arr)
+        if not fallback:
+            delta = find_knee(deltas, curve)
+            if delta is None:
+                fallback = "Kneedle found no knee in the score curve (not convex)"
     if fallback:
         delta = default_delta(backend)
         warnings.warn(f"calibration of {camera!r}: {fallback}; using {backend.name}'s default Δ={delta}",

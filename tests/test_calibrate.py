@@ -13,11 +13,13 @@ from detector.calibrate import (
     DELTAS,
     CalibrationError,
     calibrate,
+    curve_shape,
     dbscan_eps,
     find_knee,
     load_calibration,
     plot_calibration,
     save_calibration,
+    search_start,
 )
 from detector.features import get_backend
 from detector.synth import shifted_sequence
@@ -38,19 +40,57 @@ def test_sweep_is_the_papers():
     np.testing.assert_allclose(np.diff(DELTAS), 0.1)
 
 
+# The paper's calibration figure: mean cv/mp per Δ = 0.0 … 0.9 and the Δ* the paper reports.
+PAPER_CURVES = {
+    "L515": ([0.0032752, 0.0032503, 0.0032552, 0.0032647, 0.0033126, 0.0033897, 0.0035278, 0.0037416,
+              0.0039905, 0.0046723], 0.6),
+    "RGB camera 1": ([0.0035139, 0.0035436, 0.0035541, 0.0035529, 0.0037000, 0.0038702, 0.0044817,
+                      0.0048061, 0.0054194, 0.0062179], 0.5),
+    "RGB camera 2": ([0.0037516, 0.0038290, 0.0038319, 0.0037313, 0.0038372, 0.0039635, 0.0045655,
+                      0.0051103, 0.0063846, 0.0084903], 0.5),
+}
+
+
+@pytest.mark.parametrize("name", list(PAPER_CURVES))
+def test_knee_of_the_papers_published_curves(name):
+    curve, paper_delta = PAPER_CURVES[name]
+    assert curve_shape(curve) == ""
+    assert find_knee(DELTAS, curve) == pytest.approx(paper_delta)
+
+
 def test_knee_of_a_constructed_curve():
-    """Flat until Δ = 0.5, then a steep rise: the knee is 0.5. Flat or falling curves have none."""
+    """Flat until Δ = 0.5, then a steep rise: the knee is 0.5. Flat, noisy or falling curves have none."""
     x = DELTAS
     bend = np.where(x <= 0.5, 1 + 0.05 * x, 1.025 + 4 * (x - 0.5))
     assert find_knee(x, bend) == pytest.approx(0.5)
-    # the same bend after an initial dip (wrong matches removed first) and with a degenerate tail
+    with_gap = bend.copy()
+    with_gap[-1] = np.nan  # no pair kept 3 matches at Δ = 0.9
+    assert find_knee(x, with_gap) == pytest.approx(0.5)
+    # a steep falling start (SIFT at Δ = 0 keeps every wrong match) is skipped; the paper's small dips are not
     dipped = bend.copy()
-    dipped[0] = 3.0
-    dipped[-1] = np.nan
-    assert find_knee(x, dipped) == pytest.approx(0.5)
+    dipped[:2] = (3.0, 1.6)
+    assert search_start(dipped) == 2 and find_knee(x, dipped) == pytest.approx(0.5)
+    assert search_start(PAPER_CURVES["RGB camera 2"][0]) == 0
     assert find_knee(x, np.ones(10)) is None
     assert find_knee(x, 1 - x) is None
+    assert "does not rise" in curve_shape(1 - x)
     assert find_knee(x[:2], bend[:2]) is None
+    with pytest.raises(CalibrationError, match="10 Δ values but 9"):
+        find_knee(x, bend[:9])
+
+
+def test_flat_tolerance_means_something():
+    """Relative noise of 1e-7 (or 0.3 %) on a constant curve is flat, not a knee at an arbitrary Δ."""
+    rng = np.random.default_rng(3)
+    for rel in (1e-7, 3e-3):
+        noisy = 0.004 * (1 + rel * rng.standard_normal(10))
+        assert "flat" in curve_shape(noisy)
+        assert find_knee(DELTAS, noisy) is None
+    # a bend smaller than the pairs' own scatter is noise: 4 pairs, each ±30 % around a 3 % bend
+    bend = np.where(DELTAS <= 0.5, 1.0, 1.0 + 0.1 * (DELTAS - 0.5))
+    rows = bend * (1 + 0.3 * rng.standard_normal((4, 10)))
+    assert "noise" in curve_shape(bend, rows)
+    assert curve_shape(bend, bend * (1 + 1e-4 * rng.standard_normal((4, 10)))) == ""
 
 
 def test_calibration_is_deterministic_and_lands_on_the_bend(sift, frames):
@@ -100,8 +140,8 @@ def test_flat_curve_falls_back(sift, monkeypatch, frames):
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         cal = calibrate(sift, [(frames[0], frames[1])] * 3, camera="c")
-    assert "no knee" in cal.fallback and cal.delta == sift.default_delta
-    assert any("no knee" in str(x.message) for x in w)
+    assert "flat" in cal.fallback and cal.delta == sift.default_delta
+    assert any("flat" in str(x.message) for x in w)
 
 
 def test_save_load_and_bad_files(sift, frames, tmp_path):
