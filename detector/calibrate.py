@@ -24,6 +24,7 @@ import logging
 import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -56,7 +57,23 @@ class Calibration(msgspec.Struct):
     delta: float  # Δ*, the threshold to use
     n_pairs: int  # usable pairs
     fallback: str = ""  # why Δ is the backend's default instead of the knee (empty when the knee was found)
-    version: int = 1
+    version: int = 2  # 1: Δ only; 2: + the knee's search start, DBSCAN eps, the pairs used
+    knee_from: float = 0.0  # Δ where the knee search started (> 0 after a falling start, ``search_start``)
+    pair_rule: str = ""  # how the pairs were chosen (e.g. "sideways/yaw by pose", "consecutive frames")
+    pairs: list[str] = []  # the pairs used, "ref → query" names
+    eps: float | None = None  # DBSCAN eps for this camera, px (None in version-1 files)
+    eps_per_image: list[float] = []  # the per-image k-distance knees eps averages
+    eps_min_pts: int = 5  # k of the k-distance (DBSCAN minPts)
+    eps_fallback: str = ""  # why eps is EPS_FALLBACK_PX (empty when calibrated)
+
+    def eps_or_fallback(self) -> tuple[float, str]:
+        """eps to use and, when it is not calibrated, why (a version-1 file has none)."""
+        if self.eps is None:
+            return EPS_FALLBACK_PX, f"calibration version {self.version} has no DBSCAN eps"
+        return float(self.eps), self.eps_fallback
+
+
+CALIBRATION_VERSION = 2
 
 
 def default_delta(backend: Backend | str) -> float:
@@ -172,6 +189,81 @@ def find_knee(deltas: Sequence[float], curve: Sequence[float]) -> float | None:
     return None if knee is None else float(np.round(knee, 3))
 
 
+# --------------------------------------------------------------------------------- shifted pairs by pose
+
+SIDEWAYS_RATIO = 2.0  # sideways pair: |t_x| ≥ this × the rest of the translation (camera frame)
+SIDEWAYS_MAX_ROT_DEG = 5.0  # … and the view turns by at most this
+SIDEWAYS_BASELINE_M = (0.02, 0.5)  # … over a baseline in this range (m)
+YAW_UP_COS = float(np.cos(np.radians(15.0)))  # yaw pair: rotation axis within 15° of the world's up axis
+YAW_DEG = (2.0, 20.0)  # … turning by this much (a third of a 60° field of view at most)
+YAW_MAX_BASELINE_M = 0.1  # … while the camera centre moves at most this (a camera off the turning axis)
+PAIR_MAX_GAP = 30  # frames between the two members of a candidate pair
+
+
+class PairMotion(msgspec.Struct, frozen=True):
+    """Relative motion of frame ``j`` seen from frame ``i`` (camera frame of ``i``: x right, y down, z ahead)."""
+
+    i: int
+    j: int
+    t: tuple[float, float, float]  # centre of j in i's camera frame, m
+    rot_deg: float  # angle between the two orientations
+    up_cos: float  # |cos| between the rotation axis and the world's up axis
+    kind: str  # "sideways" | "yaw" | "" (not a shifted pair)
+
+
+def pair_motion(i: int, j: int, a: Any, b: Any, up: Sequence[float] = (0.0, 0.0, 1.0)) -> PairMotion:
+    """Classify the relative camera pose of two clean-run frames (``fleet.geometry.Pose``, camera in map)."""
+    t = a.rotation.inv().apply(b.t - a.t)
+    rv = (a.rotation.inv() * b.rotation).as_rotvec()
+    ang = float(np.degrees(np.linalg.norm(rv)))
+    axis_world = a.rotation.apply(rv) / max(float(np.linalg.norm(rv)), 1e-12)
+    up_cos = abs(float(np.dot(axis_world, np.asarray(up, float) / np.linalg.norm(up))))
+    base = float(np.linalg.norm(t))
+    kind = ""
+    if (ang <= SIDEWAYS_MAX_ROT_DEG and SIDEWAYS_BASELINE_M[0] <= base <= SIDEWAYS_BASELINE_M[1]
+            and abs(t[0]) >= SIDEWAYS_RATIO * float(np.hypot(t[1], t[2]))):
+        kind = "sideways"
+    elif YAW_DEG[0] <= ang <= YAW_DEG[1] and up_cos >= YAW_UP_COS and base <= YAW_MAX_BASELINE_M:
+        kind = "yaw"
+    return PairMotion(i, j, (float(t[0]), float(t[1]), float(t[2])), ang, up_cos, kind)
+
+
+def shift_pairs_by_pose(poses: Sequence[Any], n: int, max_gap: int = PAIR_MAX_GAP) -> list[PairMotion]:
+    """Up to ``n`` clean-run pairs whose relative pose is a sideways translation or a pure yaw.
+
+    ``poses``: the camera pose of each frame (``None`` where unknown), in run order. Candidates are pairs
+    at most ``max_gap`` frames apart; the ones that qualify (``pair_motion``) are spread over the run.
+    """
+    out = []
+    for i, a in enumerate(poses):
+        if a is None:
+            continue
+        for j in range(i + 1, min(len(poses), i + 1 + max_gap)):
+            if poses[j] is None:
+                continue
+            m = pair_motion(i, j, a, poses[j])
+            if m.kind:
+                out.append(m)
+    if n > 0 and len(out) > n:
+        idx = np.unique(np.linspace(0, len(out) - 1, n).round().astype(int))
+        out = [out[k] for k in idx]
+    return out
+
+
+SHIFTS_PX = (4, 8, 16, 32)
+"""Offsets of the synthetic shifts (a few to tens of pixels), cycled over the frames."""
+
+
+def synthetic_shift(image: np.ndarray, shift: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two crops of one frame offset sideways by ``shift`` px: every correct match moves by exactly −shift."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
+        raise CalibrationError(f"synthetic_shift needs an image array, got {type(image).__name__}")
+    w = image.shape[1]
+    if not 0 < shift < w // 2:
+        raise CalibrationError(f"shift {shift} px must be in (0, {w // 2}) for a {w} px wide image")
+    return np.ascontiguousarray(image[:, : w - shift]), np.ascontiguousarray(image[:, shift:])
+
+
 def calibrate(
     backend: Backend,
     pairs: Iterable[tuple[np.ndarray | Features, np.ndarray | Features]],
@@ -179,13 +271,18 @@ def calibrate(
     deltas: np.ndarray = DELTAS,
     progress: bool = False,
     total: int | None = None,
+    pair_names: Sequence[str] = (),
+    pair_rule: str = "",
+    min_pts: int = 5,
 ) -> Calibration:
-    """Self-calibrate Δ for ``camera`` from shifted pairs (images or precomputed ``Features``).
+    """Self-calibrate Δ and DBSCAN's eps for ``camera`` from clean pairs (images or ``Features``).
 
-    Fallback (recorded in ``Calibration.fallback``, with a warning): fewer than 2 usable pairs, or a
-    curve with no knee (flat / not convex) → the backend's default Δ (``default_delta``).
+    eps comes from the pairs' own clean frames (``calibrate_eps``, each frame once). Fallback (recorded in
+    ``Calibration.fallback``, with a warning): fewer than 2 usable pairs, or a curve that cannot hold a
+    knee (``curve_shape``) or has none → the backend's default Δ (``default_delta``).
     """
     rows = []
+    seen: dict[int, Features] = {}
     it = pairs
     if progress:
         from tqdm import tqdm
@@ -196,6 +293,8 @@ def calibrate(
         n_seen += 1
         fa = a if isinstance(a, Features) else backend.extract(a)
         fb = b if isinstance(b, Features) else backend.extract(b)
+        seen.setdefault(id(a), fa)
+        seen.setdefault(id(b), fb)
         matches = backend.match(fa, fb)
         s = pair_scores(fa, fb, matches, deltas)
         if np.isfinite(s).sum() < 2:
@@ -216,10 +315,13 @@ def calibrate(
         lo = np.nanmin(arr, axis=0)
         hi = np.nanmax(arr, axis=0)
     delta = None
+    knee_from = 0.0
     if not fallback:
         fallback = curve_shape(curve, arr)
         if not fallback:
             delta = find_knee(deltas, curve)
+            fin = np.isfinite(curve)
+            knee_from = float(np.asarray(deltas)[fin][search_start(curve[fin])])
             if delta is None:
                 fallback = "Kneedle found no knee in the score curve (not convex)"
     if fallback:
@@ -227,6 +329,8 @@ def calibrate(
         warnings.warn(f"calibration of {camera!r}: {fallback}; using {backend.name}'s default Δ={delta}",
                       stacklevel=2)
         log.warning("calibration of %r: %s; using default Δ=%s", camera, fallback, delta)
+
+    ecal = calibrate_eps(list(seen.values()), min_pts=min_pts)
 
     def lst(v: np.ndarray) -> list[float | None]:
         return [None if not np.isfinite(x) else float(x) for x in v]
@@ -242,6 +346,13 @@ def calibrate(
         delta=float(delta),
         n_pairs=len(rows),
         fallback=fallback,
+        knee_from=knee_from,
+        pair_rule=pair_rule,
+        pairs=list(pair_names),
+        eps=ecal.eps,
+        eps_per_image=ecal.per_image,
+        eps_min_pts=min_pts,
+        eps_fallback=ecal.fallback,
     )
 
 
@@ -262,6 +373,11 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationError(f"calibration file {p} is not a valid calibration: {e}") from e
     if not 0.0 <= cal.delta < 1.0:
         raise CalibrationError(f"calibration file {p}: delta {cal.delta} is outside [0, 1)")
+    if not 1 <= cal.version <= CALIBRATION_VERSION:
+        raise CalibrationError(f"calibration file {p}: version {cal.version} is not one this fleetwatch reads "
+                               f"(1 … {CALIBRATION_VERSION}); recalibrate with `fleetwatch calibrate`")
+    if cal.eps is not None and not cal.eps > 0:
+        raise CalibrationError(f"calibration file {p}: eps {cal.eps} must be > 0 px")
     return cal
 
 
@@ -290,6 +406,49 @@ def plot_calibration(cal: Calibration, path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+EPS_FALLBACK_PX = 30.0
+"""DBSCAN eps when no clean frame gives a k-distance knee (or no calibration is given), px."""
+
+
+class EpsCalibration(msgspec.Struct, frozen=True):
+    """DBSCAN eps of one camera: the mean of the per-image k-distance knees over clean-run frames."""
+
+    eps: float  # px, what every frame of the camera uses
+    per_image: list[float]  # knee of each image that had one, px
+    n_images: int  # images looked at
+    min_pts: int  # the k of the k-distance (= DBSCAN minPts)
+    fallback: str = ""  # why eps is EPS_FALLBACK_PX (empty when calibrated)
+
+
+def calibrate_eps(keypoint_sets: Iterable[np.ndarray | Features], min_pts: int = 5) -> EpsCalibration:
+    """eps once per camera, as the paper's Algorithm 1 does ("average Eps … for some random images").
+
+    Each clean frame's keypoints give one knee of the sorted k-distance curve (``kdistance_knee``, k =
+    minPts); eps is their mean. Recomputing it per frame from that frame's unmatched points (what the
+    paper does not do) finds clusters even in uniform random points, i.e. alarms on change-free frames.
+    """
+    knees, n = [], 0
+    for pts in keypoint_sets:
+        n += 1
+        kp = pts.keypoints if isinstance(pts, Features) else pts
+        e = kdistance_knee(kp, k=min_pts)
+        if e is not None:
+            knees.append(float(e))
+    if n == 0:
+        raise CalibrationError("no clean frames given to calibrate DBSCAN's eps")
+    if not knees:
+        why = f"no k-distance knee in any of {n} clean frame(s)"
+        log.warning("DBSCAN eps: %s; using %g px", why, EPS_FALLBACK_PX)
+        return EpsCalibration(EPS_FALLBACK_PX, [], n, min_pts, why)
+    return EpsCalibration(float(np.mean(knees)), [round(v, 3) for v in knees], n, min_pts)
+
+
+def kdistance_knee(points: np.ndarray, k: int = 5) -> float | None:
+    """Knee of one image's sorted k-distance curve (px), or None (fewer than k + 2 points, or no knee)."""
+    v = dbscan_eps(points, k=k, fallback=-1.0)
+    return None if v < 0 else v
 
 
 def dbscan_eps(points: np.ndarray, k: int = 5, fallback: float = 30.0) -> float:

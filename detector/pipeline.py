@@ -3,8 +3,10 @@
 The paper's method (preset ``paper``): match keypoints with threshold Δ; the overlap is the box of the
 matched query points; segment the query; an instance is anomalous when its unmatched keypoints outnumber
 its matched ones by ``margin`` (``segment`` regions, their points removed); the leftover unmatched query
-points in the overlap are clustered with DBSCAN (minPts 5, eps from the k-distance knee) → ``cluster``
-regions.
+points in the overlap are clustered with DBSCAN (minPts 5; eps calibrated once per camera, the mean of the
+clean frames' k-distance knees, ``detector.calibrate.calibrate_eps``, given as ``eps``) → ``cluster`` regions.
+Without a calibrated eps, the knee of the *reference* frame's keypoints stands in (a clean frame, the same
+estimator; never the query's unmatched points, whose knee finds clusters in uniform noise).
 
 Our default (preset ``default``) keeps that skeleton and fixes what failed on real robot data (NOTES.md):
 - geometric overlap: a MAGSAC homography fitted to the matches above Δ; then every mutual candidate (any
@@ -86,7 +88,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "segmenter_conf": None,  # segmenter settings (None = its defaults)
     "margin": 1,  # instance rule: n_unmatched − n_matched ≥ margin → anomalous instance
     "min_pts": 5,  # DBSCAN minPts (paper: 5)
-    "eps": None,  # DBSCAN eps in px; None = knee of the k-distance curve
+    "eps": None,  # DBSCAN eps in px (the camera's calibration); None = k-distance knee of the reference frame
     "eps_max": 0.05,  # cap on eps as a share of the image diagonal; None = no cap (paper)
     "missing": True,  # the symmetric pass: removed objects from unmatched reference points
     "min_keypoints": 16,  # fewer keypoints in either image → cannot_compare (blank / textureless)
@@ -573,9 +575,11 @@ class Pipeline:
             regions += self._change_regions(small, change_full, left, qf.keypoints[q_matched], r_unm_pts,
                                             ov.mask, regions, eps_cap, query, ref, ov.homography)
         else:
-            regions += self._cluster_regions(left, qf.keypoints[q_matched], "cluster", eps_cap, trace, (qw, qh))
+            regions += self._cluster_regions(left, qf.keypoints[q_matched], "cluster", eps_cap, trace, (qw, qh),
+                                             rf.keypoints)
             if c["missing"] and len(r_unm_pts):
-                regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh))
+                regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh),
+                                                 rf.keypoints)
         timings["regions"] = (time.perf_counter() - t) * 1e3
         return Report(status="ok", regions=regions, **fields)
 
@@ -628,14 +632,21 @@ class Pipeline:
                 yield m, inst.label, inst.score, inside
 
     def _cluster_regions(self, pts: np.ndarray, matched_pts: np.ndarray | None, kind: str,
-                         eps_cap: float | None, trace: Trace, size: tuple[int, int]) -> list[Region]:
-        """The paper's DBSCAN on leftover unmatched points; each cluster's box is its points' min/max."""
-        from detector.calibrate import dbscan_eps
+                         eps_cap: float | None, trace: Trace, size: tuple[int, int],
+                         ref_kp: np.ndarray) -> list[Region]:
+        """The paper's DBSCAN on leftover unmatched points; each cluster's box is its points' min/max.
+
+        eps: the camera's calibrated one (``conf["eps"]``), else the k-distance knee of the reference
+        frame's keypoints (``EPS_FALLBACK_PX`` when it has none)."""
+        from detector.calibrate import EPS_FALLBACK_PX, dbscan_eps
 
         c = self.conf
         if len(pts) < c["min_pts"]:
             return []
-        eps = float(c["eps"]) if c["eps"] is not None else dbscan_eps(pts, k=c["min_pts"])
+        if c["eps"] is not None:
+            eps = float(c["eps"])
+        else:
+            eps = trace.eps if trace.eps is not None else dbscan_eps(ref_kp, k=c["min_pts"], fallback=EPS_FALLBACK_PX)
         if eps_cap is not None:
             eps = min(eps, eps_cap)
         trace.eps = eps

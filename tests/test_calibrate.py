@@ -11,6 +11,7 @@ import pytest
 
 from detector.calibrate import (
     DELTAS,
+    EPS_FALLBACK_PX,
     CalibrationError,
     calibrate,
     curve_shape,
@@ -196,3 +197,55 @@ def test_cli_calibrate(tmp_path, frames, capsys):
     (d / "001.png").write_bytes(b"not a png")
     assert main(args) == 2
     assert "001.png: not a readable image" in capsys.readouterr().err
+
+
+def test_calibrated_eps_gives_no_cluster_on_a_change_free_sim_pair():
+    """eps once per camera (mean of the clean frames' k-distance knees), stored with Δ: a change-free
+    simulated pair (a query run at the reference's poses, nothing changed) then has no DBSCAN cluster,
+    where the per-frame knee of the query's own unmatched points finds some on the same pair."""
+    from agents.sim import make_site
+    from detector.pipeline import Pipeline, _dbscan
+    from fleet.geometry import CameraModel
+
+    cam = CameraModel(width=320, height=240, fx=250.0, fy=250.0, cx=160.0, cy=120.0)
+    site = make_site("office", 1)
+    ref = site.run("reference", n_frames=12, camera=cam)
+    query = site.run("query", seed=3, n_frames=12, camera=cam, changes="none", nuisances="none")
+    frames = [ref.frame(i).image for i in range(12)]
+    pipe = Pipeline("paper", backend="orb", conf={"segmenter": None})
+    cal = calibrate(pipe.backend, list(zip(frames[:-1], frames[1:], strict=True)), camera="front")
+    assert cal.eps is not None and cal.eps_fallback == "" and len(cal.eps_per_image) >= 6
+    assert cal.eps == pytest.approx(np.mean(cal.eps_per_image), rel=1e-3)
+    pipe.conf["eps"] = cal.eps
+    report, trace = pipe.compare_traced(frames[0], query.frame(0).image, delta=cal.delta)
+    assert report.status == "ok" and report.n_matches > 20
+    assert [r for r in report.regions if r.kind == "cluster"] == []
+    unmatched = trace.query_kp[~trace.query_matched]
+    per_frame = dbscan_eps(unmatched, k=5)
+    assert len(set(_dbscan(unmatched, per_frame, 5)) - {-1}) >= 1
+
+
+def test_calibration_file_version_2_and_old_files(sift, frames, tmp_path):
+    cal = calibrate(sift, list(zip(frames[:-1], frames[1:], strict=True)), camera="front",
+                    pair_names=["a → b"] * 4, pair_rule="consecutive frames")
+    assert cal.version == 2 and cal.eps is not None and cal.pairs == ["a → b"] * 4
+    path = tmp_path / "v1.json"
+    old = json.loads(msgspec_json(cal))
+    for k in ("knee_from", "pair_rule", "pairs", "eps", "eps_per_image", "eps_min_pts", "eps_fallback"):
+        old.pop(k)
+    old["version"] = 1
+    path.write_text(json.dumps(old))
+    v1 = load_calibration(path)
+    assert v1.version == 1 and v1.delta == cal.delta and v1.eps is None
+    eps, why = v1.eps_or_fallback()
+    assert eps == EPS_FALLBACK_PX and "version 1 has no DBSCAN eps" in why
+    old["version"] = 7
+    path.write_text(json.dumps(old))
+    with pytest.raises(CalibrationError, match="version 7 is not one this fleetwatch reads"):
+        load_calibration(path)
+
+
+def msgspec_json(obj) -> str:
+    import msgspec
+
+    return msgspec.json.encode(obj).decode()
