@@ -228,18 +228,20 @@ def pair_motion(i: int, j: int, a: Any, b: Any, up: Sequence[float] = (0.0, 0.0,
     return PairMotion(i, j, (float(t[0]), float(t[1]), float(t[2])), ang, up_cos, kind)
 
 
-def shift_pairs_by_pose(poses: Sequence[Any], n: int, max_gap: int = PAIR_MAX_GAP) -> list[PairMotion]:
+def shift_pairs_by_pose(poses: Sequence[Any], n: int, max_gap: int = PAIR_MAX_GAP,
+                        groups: Sequence[Any] | None = None) -> list[PairMotion]:
     """Up to ``n`` clean-run pairs whose relative pose is a sideways translation or a pure yaw.
 
-    ``poses``: the camera pose of each frame (``None`` where unknown), in run order. Candidates are pairs
-    at most ``max_gap`` frames apart; the ones that qualify (``pair_motion``) are spread over the run.
+    ``poses``: the camera pose of each frame (``None`` where unknown), in run order; ``groups`` (one label
+    per frame, e.g. the robot) keeps pairs within one sequence. Candidates are pairs at most ``max_gap``
+    frames apart; the ones that qualify (``pair_motion``) are spread over the run.
     """
     out = []
     for i, a in enumerate(poses):
         if a is None:
             continue
         for j in range(i + 1, min(len(poses), i + 1 + max_gap)):
-            if poses[j] is None:
+            if poses[j] is None or (groups is not None and groups[j] != groups[i]):
                 continue
             m = pair_motion(i, j, a, poses[j])
             if m.kind:
@@ -248,6 +250,34 @@ def shift_pairs_by_pose(poses: Sequence[Any], n: int, max_gap: int = PAIR_MAX_GA
         idx = np.unique(np.linspace(0, len(out) - 1, n).round().astype(int))
         out = [out[k] for k in idx]
     return out
+
+
+def choose_pairs(poses: Sequence[Any], n: int, step: int = 1, usable: Sequence[bool] | None = None,
+                 groups: Sequence[Any] | None = None) -> tuple[list[tuple[int, int]], str]:
+    """The calibration pairs of a clean run by the documented rule, and the rule's name.
+
+    1. Pairs whose relative pose is a sideways translation or a pure yaw (``shift_pairs_by_pose``), when at
+       least ``MIN_PAIRS`` qualify: the paper's horizontally shifted pairs.
+    2. Otherwise frames ``i, i + step`` of the run (real small-baseline pairs). Measured on real frames
+       (``benchmarks/calibration_pairs.py``): their knee raises match precision (TUM, XFeat +
+       LighterGlue: 0.904 at Δ = 0 → 0.979 at Δ* = 0.6), while exact synthetic shifts of one frame have
+       almost no wrong matches to separate and their curve has no knee; and neither a robot's clean run
+       (ObChange) nor the simulator's has pose-chosen shifted pairs, since ground robots drive forward.
+    ``usable[i]`` False drops frame i (no image or pose); ``groups`` keeps pairs within one sequence.
+    """
+    ok = list(usable) if usable is not None else [True] * len(poses)
+    chosen = shift_pairs_by_pose([p if ok[i] else None for i, p in enumerate(poses)], n, groups=groups)
+    if len(chosen) >= MIN_PAIRS:
+        kinds = sorted({m.kind for m in chosen})
+        return [(m.i, m.j) for m in chosen], f"pairs chosen by pose ({'/'.join(kinds)}: the paper's shifted pairs)"
+    step = max(1, int(step))
+    cand = [(i, i + step) for i in range(len(poses) - step) if ok[i] and ok[i + step]
+            and (groups is None or groups[i] == groups[i + step])]
+    if n > 0 and len(cand) > n:
+        idx = np.unique(np.linspace(0, len(cand) - 1, n).round().astype(int))
+        cand = [cand[k] for k in idx]
+    why = "no pose" if all(p is None for p in poses) else f"{len(chosen)} pose-chosen shifted pair(s)"
+    return cand, f"frames i, i+{step} of the clean run ({why}; real small-baseline pairs)"
 
 
 SHIFTS_PX = (4, 8, 16, 32)

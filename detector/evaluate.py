@@ -178,12 +178,15 @@ def _spread(items: Sequence[Any], n: int) -> list[Any]:
 Source = tuple[Any, Callable[[], np.ndarray]]  # (cache key, image loader)
 
 
-def calibration_pairs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[tuple[Source, Source]], str]:
-    """Shifted clean pairs for self-calibration and a sentence saying where they come from.
+def calibration_pairs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[tuple[Source, Source]], str, list[str]]:
+    """Clean pairs for self-calibration, a sentence saying how they were chosen, and their names.
 
-    Runs mode: consecutive frames of the reference run (the paper's shifted pairs). Pairs mode: the
-    reference images of consecutive pairs. Cache keys match the jobs', so no image is extracted twice.
+    Runs mode: the reference run's pairs by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose,
+    else frames i, i + step). Pairs mode: the reference images of consecutive pairs. Cache keys match the
+    jobs', so no image is extracted twice.
     """
+    from detector.calibrate import choose_pairs
+
     n, step = conf["calibration_pairs"], max(1, conf["calibration_step"])
     if ds.mode == "runs":
         ref = ds.reference
@@ -192,9 +195,12 @@ def calibration_pairs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[tuple[Sou
         def src(i: int) -> Source:
             return ("ref", i), lambda: ref.image(i)
 
-        ok = [i for i in range(len(ref) - step) if i not in ref.missing and i + step not in ref.missing]
-        pairs = [(src(i), src(i + step)) for i in _spread(ok, n)]
-        return pairs, f"{len(pairs)} pairs of consecutive frames (step {step}) of the reference run {ref.name!r}"
+        poses = [None if i in ref.missing else ref.camera_pose(i, max_gap=conf["pose_max_gap"])
+                 for i in range(len(ref))]
+        chosen, rule = choose_pairs(poses, n, step, usable=[i not in ref.missing for i in range(len(ref))])
+        pairs = [(src(i), src(j)) for i, j in chosen]
+        names = [f"{ref.frames[i][1].name} → {ref.frames[j][1].name}" for i, j in chosen]
+        return pairs, f"{len(pairs)} {rule} of the reference run {ref.name!r}", names
     refs: list[Path] = []
     for p in ds.pairs:
         if not refs or refs[-1] != p.reference:
@@ -204,18 +210,21 @@ def calibration_pairs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[tuple[Sou
         return ("pair", str(path)), lambda: _img(path)
 
     ok = [k for k in range(len(refs) - 1) if refs[k].is_file() and refs[k + 1].is_file()]
-    pairs = [(psrc(refs[k]), psrc(refs[k + 1])) for k in _spread(ok, n)]
-    return pairs, f"{len(pairs)} pairs of consecutive pairs' reference images"
+    chosen_k = _spread(ok, n)
+    pairs = [(psrc(refs[k]), psrc(refs[k + 1])) for k in chosen_k]
+    names = [f"{refs[k].name} → {refs[k + 1].name}" for k in chosen_k]
+    return pairs, f"{len(pairs)} pairs of consecutive pairs' reference images", names
 
 
 def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
                    feats: Callable[[Any, Callable[[], np.ndarray]], Any]) -> dict[str, Any]:
-    """Δ from the clean reference images (never from ground truth); falls back to the backend's default."""
-    if conf["delta"] is not None:
-        return {"delta": float(conf["delta"]), "source": "given on the command line / config", "fallback": ""}
+    """Δ and DBSCAN's eps from the clean reference images (never from ground truth).
+
+    A Δ given in ``conf`` is used as is (eps is still calibrated from the same pairs); a failed calibration
+    falls back to the backend's default Δ and the reference frame's k-distance knee for eps."""
     from detector.calibrate import CalibrationError, calibrate
 
-    pairs, where = calibration_pairs(ds, conf)
+    pairs, where, names = calibration_pairs(ds, conf)
 
     def gen():
         for a, b in pairs:
@@ -227,17 +236,26 @@ def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # a fallback is reported in delta_source instead
-            cal = calibrate(pipeline.backend, gen(), camera=ds.name)
+            cal = calibrate(pipeline.backend, gen(), camera=ds.name, pair_names=names, pair_rule=where,
+                            min_pts=int(pipeline.conf.get("min_pts", 5)) if hasattr(pipeline, "conf") else 5)
     except CalibrationError as e:
         from detector.calibrate import default_delta
 
-        d = default_delta(pipeline.backend)
-        return {"delta": d, "source": f"backend default Δ, because self-calibration failed: {e}", "fallback": str(e)}
+        d = float(conf["delta"]) if conf["delta"] is not None else default_delta(pipeline.backend)
+        return {"delta": d, "source": f"backend default Δ, because self-calibration failed: {e}", "fallback": str(e),
+                "eps": None, "eps_source": "the reference frame's k-distance knee (calibration failed)"}
     src = f"self-calibrated (knee of cv/mp) from {where}"
     if cal.fallback:
         src = f"backend default Δ, because self-calibration from {where} failed: {cal.fallback}"
-    return {"delta": cal.delta, "source": src, "fallback": cal.fallback, "curve": cal.curve,
-            "deltas": cal.deltas, "n_pairs": cal.n_pairs}
+    delta = cal.delta
+    if conf["delta"] is not None:
+        delta, src = float(conf["delta"]), "given on the command line / config"
+    eps_src = (f"mean of {len(cal.eps_per_image)} clean frames' k-distance knees (minPts {cal.eps_min_pts})"
+               if not cal.eps_fallback else f"fallback {cal.eps:g} px: {cal.eps_fallback}")
+    return {"delta": delta, "source": src, "fallback": cal.fallback, "curve": cal.curve,
+            "band_min": cal.band_min, "band_max": cal.band_max, "deltas": cal.deltas, "n_pairs": cal.n_pairs,
+            "knee_from": cal.knee_from, "pairs": cal.pairs, "eps": cal.eps, "eps_source": eps_src,
+            "eps_per_image": cal.eps_per_image}
 
 
 # ------------------------------------------------------------------------------------------------ scoring
@@ -304,6 +322,12 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
 
     cal = self_calibrate(pipeline, ds, conf, lambda key, load: cached(key, load)[1])
     delta = float(cal["delta"])
+    pconf = getattr(pipeline, "conf", None)
+    if isinstance(pconf, dict) and "eps" in pconf:
+        if pconf["eps"] is not None and (conf["pipeline"] or {}).get("eps") is not None:
+            cal["eps_source"] = f"given in the pipeline settings ({pconf['eps']:g} px)"
+        elif cal.get("eps") is not None:
+            pconf["eps"] = float(cal["eps"])  # one eps for every frame of this camera (the paper)
 
     scores: list[FrameScore] = []
     trivial: list[FrameScore] = []
@@ -543,14 +567,31 @@ def fmt(v: Any, pct: bool = False) -> str:
 
 def group_table(m: dict[str, Any]) -> list[str]:
     """Markdown rows of the scores by query run and by frame tag (report.md and the sim benchmark)."""
-    lines = ["| group | frames | P | R | F1 | frame acc. | false alarms / change-free |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| group | frames | cannot compare | P | R | F1 | frame acc. | false regions / frame "
+             "| false alarms / change-free |",
+             "|---|---|---|---|---|---|---|---|---|"]
     items = [(f"run {g}", v) for g, v in m.get("by_group", {}).items()]
     items += [(f"{k} = {val}", v) for k, vals in m.get("by_tag", {}).items() for val, v in vals.items()]
     for g, v in items:
-        lines.append(f"| {g} | {v['frames']} | {fmt(v['precision'])} | {fmt(v['recall'])} | {fmt(v['f1'])} | "
-                     f"{fmt(v['frame_accuracy'], True)} | {fmt(v['false_alarms_per_change_free_frame'])} |")
+        lines.append(f"| {g} | {v['frames']} | {v.get('cannot_compare_frames', '–')} | {fmt(v['precision'])} | "
+                     f"{fmt(v['recall'])} | {fmt(v['f1'])} | {fmt(v['frame_accuracy'], True)} | "
+                     f"{fmt(v.get('false_regions_per_frame'))} | {fmt(v['false_alarms_per_change_free_frame'])} |")
     return lines
+
+
+def _calibration_lines(cal: dict[str, Any]) -> list[str]:
+    """report.md lines saying which pairs calibrated Δ and what DBSCAN eps every frame used."""
+    out = []
+    if cal.get("pairs"):
+        shown = ", ".join(cal["pairs"][:6]) + (f", … ({len(cal['pairs'])} in all)" if len(cal["pairs"]) > 6 else "")
+        out.append(f"- calibration pairs: {shown}")
+    if cal.get("knee_from"):
+        out.append(f"- knee sought from Δ = {cal['knee_from']:.1f} (the curve falls steeply before it)")
+    if cal.get("eps") is not None:
+        out.append(f"- DBSCAN eps = {cal['eps']:.2f} px for every frame — {cal.get('eps_source', '')}")
+    elif cal.get("eps_source"):
+        out.append(f"- DBSCAN eps: {cal['eps_source']}")
+    return out
 
 
 def render_report(r: dict[str, Any]) -> str:
@@ -558,12 +599,16 @@ def render_report(r: dict[str, Any]) -> str:
     m, t, c = r["metrics"], r["trivial_full_frame"], r["metrics_compared_only"]
     L = [f"# fleetwatch eval — {r['name']}", "",
          f"- dataset: `{r['dataset']}` ({r['mode']} mode); preset **{r['preset']}**, backend **{r['backend']}**",
+         *([f"- components that ran: {r['components']}"] if r.get("components") else []),
          f"- Δ = {r['delta']:.3f} — {r['delta_source']}",
+         *_calibration_lines(r.get("calibration") or {}),
          f"- reference selection (runs mode): by camera pose, ≤ {r['selection_limits']['max_distance_m']} m and "
          f"≤ {r['selection_limits']['max_angle_deg']}° between optical axes",
          f"- frames scored: {r['frames_scored']} ({m['frames_with_changes']} with changes, "
-         f"{m['change_free_frames']} change-free); unlabelled frames skipped: {r['frames_listed_unlabelled']}; "
-         f"frames that could not be compared: {m['cannot_compare_frames']} (scored as 'nothing detected')",
+         f"{m['change_free_frames']} change-free); unlabelled frames skipped: {r['frames_listed_unlabelled']}",
+         f"- **frames that could not be compared: {m['cannot_compare_frames']}** "
+         f"({m.get('cannot_compare_with_changes', 0)} with changes, {m.get('cannot_compare_change_free', 0)} "
+         "change-free): they detect nothing (their objects are FN) and are never counted correct",
          f"- scoring wall time {r['wall_s']:.1f} s (without the Δ sweep and plots); "
          f"peak memory (ru_maxrss) {r['peak_rss_mb']:.0f} MB", "",
          "## Summary", "",
@@ -572,7 +617,11 @@ def render_report(r: dict[str, Any]) -> str:
         ("object precision", m["object"]["precision"], c["object"]["precision"], t["object"]["precision"], False),
         ("object recall", m["object"]["recall"], c["object"]["recall"], t["object"]["recall"], False),
         ("object F1", m["object"]["f1"], c["object"]["f1"], t["object"]["f1"], False),
+        ("false regions / frame (all frames)", m.get("false_regions_per_frame"),
+         c.get("false_regions_per_frame"), t.get("false_regions_per_frame"), False),
         ("frame accuracy", m["frame_accuracy"], c["frame_accuracy"], t["frame_accuracy"], True),
+        ("strict frame accuracy", m.get("frame_accuracy_strict"), c.get("frame_accuracy_strict"),
+         t.get("frame_accuracy_strict"), True),
         ("… on frames with changes", m["frame_accuracy_changed"], c["frame_accuracy_changed"],
          t["frame_accuracy_changed"], True),
         ("… on change-free frames", m["frame_accuracy_change_free"], c["frame_accuracy_change_free"],
@@ -675,7 +724,8 @@ def run(args: argparse.Namespace) -> int:
     m = r["metrics"]
     print(f"{r['name']}: preset {r['preset']}, backend {r['backend']}, Δ={r['delta']:.2f}: "
           f"object P/R/F1 {m['object']['precision']:.3f}/{m['object']['recall']:.3f}/{m['object']['f1']:.3f}, "
-          f"frame accuracy {100 * m['frame_accuracy']:.1f} %, false alarms/change-free frame "
+          f"frame accuracy {100 * m['frame_accuracy']:.1f} %, false regions/frame "
+          f"{fmt(m['false_regions_per_frame'])}, false alarms/change-free frame "
           f"{fmt(m['false_alarms_per_change_free_frame'])}, cannot compare {m['cannot_compare_frames']}, "
           f"problems {len(r['problems'])} → {out / 'report.md'}")
     return 0

@@ -24,16 +24,28 @@ SIZE_BINS: tuple[tuple[str, float], ...] = (("small", 32.0**2), ("medium", 96.0*
 DEFINITIONS: dict[str, str] = {
     "pairing": (
         f"Predicted regions (their boxes) and ground-truth boxes are paired one-to-one by the Hungarian "
-        f"algorithm maximising total box IoU; a pair counts only when IoU ≥ {IOU_THRESHOLD}."
+        f"algorithm among the pairs with IoU ≥ {IOU_THRESHOLD} only: it maximises the number of such pairs "
+        "first, and the total IoU among the pairings with that number second."
     ),
     "object P/R/F1": (
         "TP = paired predictions, FP = unpaired predictions, FN = unpaired GT objects, summed over all "
         "scored frames (micro); P = TP/(TP+FP), R = TP/(TP+FN), F1 = 2PR/(P+R)."
     ),
     "frame accuracy": (
-        "The paper's frame-level accuracy under the same pairing: a frame with changes is correct when at "
-        "least one GT object is paired; a change-free frame is correct when nothing is detected."
+        "The paper's frame-level accuracy under the same pairing, over all scored frames: a frame with "
+        "changes is correct when at least one GT object is paired (whatever false regions it also has); a "
+        "change-free frame is correct when nothing is detected; a frame that could not be compared "
+        "(cannot_compare) is never correct."
     ),
+    "strict frame accuracy": (
+        "A frame is correct when every GT object is paired and no predicted region is unpaired (change-free: "
+        "nothing detected); a frame that could not be compared is never correct."
+    ),
+    "cannot_compare frames": (
+        "Frames the pipeline refused (too few matches, no reference near the pose, …): their GT objects count "
+        "as FN, they predict nothing, and they count as wrong in both frame accuracies."
+    ),
+    "false regions per frame": "Unpaired predicted regions (FP) on all scored frames ÷ number of scored frames.",
     "false alarms / change-free frame": "Predicted regions on change-free frames ÷ number of change-free frames.",
     "change-free frames with any alarm": "Share of change-free frames with at least one predicted region.",
     "pixel IoU/F1": (
@@ -78,7 +90,10 @@ def _intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def one_to_one(score: np.ndarray, admissible: np.ndarray) -> list[tuple[int, int]]:
-    """Hungarian pairing maximising ``score`` among admissible (row, col) cells only."""
+    """Hungarian pairing over admissible (row, col) cells: most pairs first, then the largest total ``score``.
+
+    Inadmissible cells cost 1e6 (more than any sum of scores in [0, 1]), so an assignment with one more
+    admissible pair always wins; among those with the most pairs, the total score is maximised."""
     if score.size == 0 or not admissible.any():
         return []
     cost = np.where(admissible, -score, 1e6)
@@ -144,7 +159,7 @@ class FrameScore:
     gt_size_labels: list[str | None]
     gt_paired: list[bool]
     pixel: tuple[int, int, int] | None = None  # (|P∩G|, |P|, |G|) where masks exist
-    compared: bool = True  # False: cannot_compare, scored as an empty prediction
+    compared: bool = True  # False: cannot_compare — an empty prediction for P/R, never a correct frame
     tags: dict[str, str] = field(default_factory=dict)
 
     @property
@@ -161,7 +176,15 @@ class FrameScore:
 
     @property
     def correct(self) -> bool:
+        """The paper's frame rule (``DEFINITIONS["frame accuracy"]``); a refused frame is never correct."""
+        if not self.compared:
+            return False
         return self.n_pred == 0 if self.change_free else self.tp >= 1
+
+    @property
+    def strict_correct(self) -> bool:
+        """Every GT object paired and no false region (``DEFINITIONS["strict frame accuracy"]``)."""
+        return self.compared and self.fp == 0 and self.fn == 0
 
 
 def score_frame(
@@ -239,9 +262,13 @@ def summarize(scores: Sequence[FrameScore], by_group: bool = True) -> dict[str, 
         "frames_with_changes": len(changed),
         "change_free_frames": len(free),
         "cannot_compare_frames": sum(not s.compared for s in scores),
+        "cannot_compare_with_changes": sum(not s.compared for s in changed),
+        "cannot_compare_change_free": sum(not s.compared for s in free),
         "object": _prf(tp, fp, fn),
         "tolerant": _prf(ttp, n_pred - ttp, n_gt - ttp),
         "frame_accuracy": (sum(s.correct for s in scores) / len(scores)) if scores else 0.0,
+        "frame_accuracy_strict": (sum(s.strict_correct for s in scores) / len(scores)) if scores else 0.0,
+        "false_regions_per_frame": fp / len(scores) if scores else None,
         "frame_accuracy_changed": (sum(s.correct for s in changed) / len(changed)) if changed else None,
         "frame_accuracy_change_free": (sum(s.correct for s in free) / len(free)) if free else None,
         "false_alarms_per_change_free_frame": (sum(s.n_pred for s in free) / len(free)) if free else None,
@@ -274,5 +301,7 @@ def _brief(scores: Sequence[FrameScore]) -> dict[str, Any]:
     return {
         "frames": s["frames"], "f1": s["object"]["f1"], "precision": s["object"]["precision"],
         "recall": s["object"]["recall"], "frame_accuracy": s["frame_accuracy"],
+        "false_regions_per_frame": s["false_regions_per_frame"],
         "false_alarms_per_change_free_frame": s["false_alarms_per_change_free_frame"],
+        "cannot_compare_frames": s["cannot_compare_frames"],
     }

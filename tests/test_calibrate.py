@@ -21,6 +21,7 @@ from detector.calibrate import (
     plot_calibration,
     save_calibration,
     search_start,
+    synthetic_shift,
 )
 from detector.features import get_backend
 from detector.synth import shifted_sequence
@@ -249,3 +250,41 @@ def msgspec_json(obj) -> str:
     import msgspec
 
     return msgspec.json.encode(obj).decode()
+
+
+def test_pairs_are_chosen_by_pose_else_consecutive():
+    """Sideways translation or pure yaw by pose first; a run that only drives forward gets frames i, i+1."""
+    from scipy.spatial.transform import Rotation
+
+    from detector.calibrate import choose_pairs, pair_motion
+    from fleet.geometry import OPTICAL_FROM_BASE_FORWARD, Pose
+
+    cam = OPTICAL_FROM_BASE_FORWARD  # optical frame of a camera looking along the base's x axis
+
+    def pose(x: float, y: float, yaw_deg: float = 0.0) -> Pose:
+        return Pose.from_rt(Rotation.from_euler("z", yaw_deg, degrees=True) * cam, (x, y, 1.0))
+
+    forward = [pose(0.1 * i, 0.0) for i in range(8)]
+    pairs, rule = choose_pairs(forward, 4)
+    assert rule.startswith("frames i, i+1") and "0 pose-chosen" in rule
+    assert len(pairs) == 4 and all(j == i + 1 for i, j in pairs)
+    sideways = [pose(0.0, -0.1 * i) for i in range(8)]  # moving along the camera's x (right) axis
+    assert pair_motion(0, 1, sideways[0], sideways[1]).kind == "sideways"
+    pairs, rule = choose_pairs(sideways, 4)
+    assert "chosen by pose (sideways" in rule and len(pairs) == 4
+    turning = [pose(0.0, 0.0, 5.0 * i) for i in range(8)]  # turning in place
+    m = pair_motion(0, 1, turning[0], turning[1])
+    assert m.kind == "yaw" and m.rot_deg == pytest.approx(5.0)
+    assert pair_motion(0, 6, turning[0], turning[6]).kind == ""  # 30°: too far for a shifted pair
+    assert "yaw" in choose_pairs(turning, 4)[1]
+    pairs, _ = choose_pairs(forward, 0, usable=[i != 3 for i in range(8)])
+    assert (2, 3) not in pairs and (3, 4) not in pairs and len(pairs) == 5
+    assert "no pose" in choose_pairs([None] * 4, 3)[1]
+
+
+def test_synthetic_shift_is_exact():
+    img = np.arange(48 * 64, dtype=np.uint8).reshape(48, 64)
+    a, b = synthetic_shift(img, 8)
+    assert a.shape == b.shape == (48, 56) and np.array_equal(a[:, 8:], b[:, :-8])
+    with pytest.raises(CalibrationError, match="shift 40 px"):
+        synthetic_shift(img, 40)

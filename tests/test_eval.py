@@ -110,9 +110,14 @@ def test_evaluate_runs_mode_end_to_end(tmp_path: Path) -> None:
     assert "self-calibrated" in r["delta_source"] or "failed" in r["delta_source"]
     assert "reference run 'reference'" in r["delta_source"]
     assert set(det.deltas[:11]) == {r["delta"]}
+    # the camera slides sideways along the wall: the pairs are chosen by pose, the documented rule's first case
+    assert "pairs chosen by pose (sideways" in r["delta_source"]
+    assert r["calibration"]["pairs"] and all("→" in p for p in r["calibration"]["pairs"])
+    assert r["calibration"]["eps"] is not None and r["calibration"]["eps"] > 0
     report = (out / "report.md").read_text()
     for needle in ("trivial full-frame box", "## Definitions", "pairing", "no reference frame within",
-                   "peak memory", "| diff |"):
+                   "peak memory", "| diff |", "frames that could not be compared: 1**", "false regions / frame",
+                   "calibration pairs: ", "DBSCAN eps = "):
         assert needle in report, needle
     assert json.loads((out / "metrics.json").read_text())["metrics"]["object"]["tp"] == m["object"]["tp"]
     assert len((out / "frames.jsonl").read_text().splitlines()) == 12

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from detector.metrics import box_iou, match_boxes, score_frame, summarize
+from detector.metrics import box_iou, match_boxes, one_to_one, score_frame, summarize
 
 GT = [(100, 100, 160, 160), (300, 200, 340, 260)]
 SIZE = (640, 480)
@@ -105,3 +105,32 @@ def test_recall_by_size_bins() -> None:
     s = summarize([score_frame("f", [gt[1]], gt)])
     assert s["recall_by_size"]["small"] == {"recall": 0.0, "n": 1}
     assert s["recall_by_size"]["large"] == {"recall": 1.0, "n": 1}
+
+
+def test_cannot_compare_frames_are_never_correct() -> None:
+    """A refused frame predicts nothing: a change-free one must not count as a correct, quiet frame."""
+    scores = [score_frame("free-refused", [], [], compared=False), score_frame("free-ok", [], []),
+              score_frame("changed-refused", [], [GT[0]], compared=False)]
+    s = summarize(scores)
+    assert s["cannot_compare_frames"] == 2
+    assert s["cannot_compare_change_free"] == 1 and s["cannot_compare_with_changes"] == 1
+    assert s["frame_accuracy"] == pytest.approx(1 / 3)
+    assert s["frame_accuracy_change_free"] == 0.5
+    assert s["object"]["fn"] == 1
+
+
+def test_false_regions_per_frame_counts_every_frame() -> None:
+    """FP over all frames (the headline) beside the change-free figure; strict accuracy needs no FP."""
+    scores = [score_frame("a", [GT[0], (500, 10, 560, 60)], [GT[0]]), score_frame("b", [(0, 0, 10, 10)], []),
+              score_frame("c", [GT[1]], [GT[1]])]
+    s = summarize(scores)
+    assert s["false_regions_per_frame"] == pytest.approx(2 / 3)
+    assert s["false_alarms_per_change_free_frame"] == 1.0
+    assert s["frame_accuracy"] == pytest.approx(2 / 3)  # "a" has a hit: correct despite its false region
+    assert s["frame_accuracy_strict"] == pytest.approx(1 / 3)  # only "c" is exactly right
+
+
+def test_pairing_maximises_the_number_of_pairs_first() -> None:
+    # the largest total IoU is one pair (0.9); two pairs of 0.31 (total 0.62) are preferred
+    iou = np.array([[0.9, 0.31], [0.31, 0.0]])
+    assert sorted(one_to_one(iou, iou >= 0.3)) == [(0, 1), (1, 0)]
