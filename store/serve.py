@@ -10,8 +10,9 @@ What the store does, and why:
   preprocessing) — eagerly for the configured backend at start, lazily (only the keyframes asked for) for
   any other — and cached next to the run as ``RUN.mcap.features-BACKEND-HASH.msgpack`` (``Features.to_bytes``
   per keyframe; HASH covers the backend settings and preset), so a restart costs a file read.
-- **Δ** is self-calibrated per camera and backend from pairs of consecutive clean-run frames (a clean run
-  has, by definition, no change between neighbouring frames), cached beside the features as JSON.
+- **Δ** and DBSCAN's **eps** are self-calibrated per camera and backend from clean-run pairs chosen by
+  ``detector.calibrate.choose_pairs`` (sideways / yaw by pose, else consecutive frames of one robot; a
+  clean run has, by definition, no change between its frames), cached beside the features as JSON.
 - **Queries** (``keys.store_reference``: ``ReferenceQuery`` → ``ReferenceReply``) and calibration requests
   (``keys.store_calibration``) are handed from the Zenoh callback to a worker pool, so several detectors
   are served at once and a slow first-time feature extraction never blocks the network thread. A query
@@ -46,7 +47,7 @@ log = logging.getLogger(__name__)
 
 default_conf: dict[str, Any] = {
     "workers": 4,  # threads answering queries (feature extraction releases the GIL in OpenCV / torch)
-    "calibration_pairs": 16,  # consecutive-frame pairs per camera used to self-calibrate Δ
+    "calibration_pairs": 16,  # clean-run pairs per camera used to self-calibrate Δ and eps
     "calibration_stride": 1,  # frames between the two members of a calibration pair
     "max_pose_gap_s": 1.0,  # no keyframe where the bracketing poses are further apart than this
     "cache": True,  # cache features / calibration next to the run files
@@ -294,26 +295,28 @@ class ReferenceStore:
         cpath = self._cache_path(runs[0], st, "calib", runs) if runs and self.serve_conf["cache"] else None
         if cpath is not None and cpath.is_file():
             try:
-                from detector.calibrate import Calibration
+                from detector.calibrate import CALIBRATION_VERSION, Calibration
 
                 cal = msgspec.json.decode(cpath.read_bytes(), type=dict[str, Calibration]).get(camera)
-                if cal is not None:
+                if cal is not None and cal.version >= CALIBRATION_VERSION:  # older caches lack eps: redo
                     with st.lock:
                         st.calibration[camera] = cal
                     return cal
             except (msgspec.DecodeError, msgspec.ValidationError, ValueError, ImportError) as e:
                 log.warning("%s: unreadable calibration cache (%s); recalibrating", cpath, e)
-        pairs = self._calibration_pairs(frames)
+        pairs, rule = self._calibration_pairs(frames)
         if not pairs:
-            log.warning("camera %s: no consecutive clean-run frames to calibrate Δ from", camera)
+            log.warning("camera %s: no pair of clean-run frames to calibrate Δ from", camera)
             return None
         from detector.calibrate import calibrate
 
         feats = self.features(name, [f for pair in pairs for f in pair])  # the pipeline's features, cached
         t0 = time.perf_counter()
-        cal = calibrate(st.pipeline.backend, list(zip(feats[0::2], feats[1::2], strict=True)), camera=camera)
-        log.info("camera %s, backend %s: Δ = %.3f from %d clean pairs (%.1f s)", camera, name, cal.delta,
-                 len(pairs), time.perf_counter() - t0)
+        cal = calibrate(st.pipeline.backend, list(zip(feats[0::2], feats[1::2], strict=True)), camera=camera,
+                        pair_names=[f"{a.keyframe_id} → {b.keyframe_id}" for a, b in pairs], pair_rule=rule,
+                        min_pts=int(getattr(st.pipeline, "conf", {}).get("min_pts", 5)))
+        log.info("camera %s, backend %s: Δ = %.3f, DBSCAN eps = %.1f px from %d clean pairs (%s; %.1f s)", camera,
+                 name, cal.delta, cal.eps or 0.0, len(pairs), rule, time.perf_counter() - t0)
         with st.lock:
             st.calibration[camera] = cal
             all_cal = dict(st.calibration)
@@ -324,15 +327,17 @@ class ReferenceStore:
                 log.warning("cannot write calibration cache %s: %s", cpath, e)
         return cal
 
-    def _calibration_pairs(self, frames: list[RefFrame]) -> list[tuple[RefFrame, RefFrame]]:
+    def _calibration_pairs(self, frames: list[RefFrame]) -> tuple[list[tuple[RefFrame, RefFrame]], str]:
+        """Clean pairs of one camera by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose, else
+        frames i, i + stride of one robot's run), and the rule that chose them."""
+        from detector.calibrate import choose_pairs
+
         stride = max(1, int(self.serve_conf["calibration_stride"]))
         n = int(self.serve_conf["calibration_pairs"])
-        pairs = [(a, b) for a, b in zip(frames, frames[stride:], strict=False)
-                 if a.robot_id == b.robot_id and b.stamp > a.stamp]
-        if len(pairs) > n:  # spread over the whole run, not just its start
-            step = len(pairs) / n
-            pairs = [pairs[int(i * step)] for i in range(n)]
-        return pairs
+        chosen, rule = choose_pairs([f.camera_pose for f in frames], n, stride,
+                                    groups=[f.robot_id for f in frames])
+        pairs = [(frames[i], frames[j]) for i, j in chosen if frames[j].stamp > frames[i].stamp]
+        return pairs, rule
 
     def prepare(self, name: str, stop_event: Any = None) -> bool:
         """Extract every keyframe's features and calibrate every camera for ``name`` (then cache).
