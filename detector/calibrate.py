@@ -412,7 +412,7 @@ def load_calibration(path: str | Path) -> Calibration:
 
 
 def plot_calibration(cal: Calibration, path: str | Path) -> None:
-    """The paper's figure: mean cv/mp over Δ, the min/max band over pairs, and the knee Δ*."""
+    """The paper's figure: mean cv/mp per Δ on a linear axis, the min/max band over pairs, the knee Δ*."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -423,14 +423,24 @@ def plot_calibration(cal: Calibration, path: str | Path) -> None:
     def arr(v: list[float | None]) -> np.ndarray:
         return np.array([np.nan if a is None else a for a in v], float)
 
+    y = arr(cal.curve)
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     ax.fill_between(x, arr(cal.band_min), arr(cal.band_max), alpha=0.25, label="min–max over pairs")
-    ax.plot(x, arr(cal.curve), "o-", label=f"mean over {cal.n_pairs} pairs")
-    label = f"Δ* = {cal.delta:.2f}" + (" (fallback)" if cal.fallback else " (knee)")
-    ax.axvline(cal.delta, color="r", ls="--", label=label)
+    ax.plot(x, y, "o-", label=f"mean over {cal.n_pairs} pairs")
+    if cal.fallback:
+        ax.axvline(cal.delta, color="r", ls="--", label=f"Δ = {cal.delta:.2f} (fallback: no knee)")
+    else:
+        k = int(np.argmin(np.abs(x - cal.delta)))
+        ax.plot([x[k]], [y[k]], "r*", ms=14, zorder=5, label=f"knee Δ* = {cal.delta:.2f}")
+        ax.axvline(cal.delta, color="r", ls="--", lw=0.8)
+        if cal.knee_from > 0:
+            ax.axvspan(x[0], cal.knee_from, color="grey", alpha=0.1, label="falling start (not searched)")
+    if np.isfinite(y).any():  # the band's extremes can dwarf the mean: frame the curve, as the paper does
+        lo, hi = np.nanmin(y), np.nanmax(y)
+        pad = 0.15 * (hi - lo) if hi > lo else 0.1 * abs(hi) + 1e-12
+        ax.set_ylim(lo - pad, hi + pad)
     ax.set_xlabel("match threshold Δ")
-    ax.set_ylabel("cv / mp")
-    ax.set_yscale("log")
+    ax.set_ylabel("cv / mp (mean over pairs)")
     ax.set_title(f"self-calibration: {cal.camera} / {cal.backend}")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()

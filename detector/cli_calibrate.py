@@ -1,10 +1,15 @@
-"""Self-calibrate the match threshold Δ for one camera: ``fleetwatch calibrate FRAMES --camera NAME``.
+"""Self-calibrate Δ and DBSCAN's eps for one camera: ``fleetwatch calibrate FRAMES --camera NAME``.
 
-FRAMES is a folder of consecutive frames from a slow horizontal pan (sorted by file name; each frame and
-the next form a shifted pair), or a text file with one pair per line, ``ref_path query_path`` (relative
-to the file's folder; ``#`` starts a comment). Writes the calibration JSON (``--out``) and, with
-``--plot``, the paper's figure. Exit codes: 0 calibrated (also with a documented fallback Δ),
-2 bad input or configuration.
+FRAMES is one of
+- a clean run in the dataset format (``docs/dataset.md``: ``frames.txt``, ``poses.txt``, ``camera.toml``):
+  its pairs are chosen by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose, else frames
+  i, i + 1);
+- a folder of consecutive frames, e.g. a slow horizontal pan (sorted by file name; each frame and the next
+  form a pair);
+- a text file with one pair per line, ``ref_path query_path`` (relative to the file's folder; ``#``
+  starts a comment): the user's own shifted pairs, used as given.
+Writes the calibration JSON (``--out``) and, with ``--plot``, the paper's figure; prints Δ*, eps and the
+pairs used. Exit codes: 0 calibrated (also with a documented fallback), 2 bad input or configuration.
 """
 
 from __future__ import annotations
@@ -28,14 +33,34 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-pairs", type=int, default=0, help="use at most this many pairs (0 = all)")
 
 
-def list_pairs(source: str | Path) -> list[tuple[Path, Path]]:
-    """The frame pairs of a folder (consecutive files) or a pairs file; bad input raises ValueError."""
+def list_pairs(source: str | Path, max_pairs: int = 0) -> tuple[list[tuple[Path, Path]], str]:
+    """The frame pairs of a run, a folder (consecutive files) or a pairs file, and how they were chosen.
+
+    Bad input raises ValueError naming the file."""
+    from detector.calibrate import choose_pairs
+    from fleet.dataset import DatasetError, read_run
+
     src = Path(source)
+    if src.is_dir() and (src / "frames.txt").is_file():
+        try:
+            run, problems = read_run(src)
+        except DatasetError as e:
+            raise ValueError(f"{src}: not a readable run: {e}") from e
+        poses = [run.camera_pose(i) for i in range(len(run))]
+        chosen, rule = choose_pairs(poses, max_pairs, usable=[i not in run.missing for i in range(len(run))])
+        if not chosen:
+            raise ValueError(f"{src}: no pair of frames to calibrate from ({len(run)} frames)")
+        return [(run.frames[i][1], run.frames[j][1]) for i, j in chosen], f"{rule} of the run {src.name!r}"
+    pairs, rule = _listed_pairs(src)
+    return (pairs[:max_pairs] if max_pairs > 0 else pairs), rule
+
+
+def _listed_pairs(src: Path) -> tuple[list[tuple[Path, Path]], str]:
     if src.is_dir():
         frames = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if len(frames) < 2:
             raise ValueError(f"{src}: need at least 2 image files ({', '.join(IMAGE_SUFFIXES)}), found {len(frames)}")
-        return list(zip(frames[:-1], frames[1:], strict=True))
+        return list(zip(frames[:-1], frames[1:], strict=True)), f"consecutive files of the folder {src.name!r}"
     if src.is_file():
         try:
             text = src.read_text()
@@ -52,7 +77,7 @@ def list_pairs(source: str | Path) -> list[tuple[Path, Path]]:
             pairs.append((src.parent / parts[0], src.parent / parts[1]))
         if not pairs:
             raise ValueError(f"{src}: no pairs listed")
-        return pairs
+        return pairs, f"the pairs listed in {src.name}"
     raise ValueError(f"{src}: no such folder or pairs file")
 
 
@@ -69,11 +94,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     try:
-        pairs = list_pairs(args.frames)
+        pairs, rule = list_pairs(args.frames, args.max_pairs)
     except ValueError as e:
         return fail(str(e))
-    if args.max_pairs > 0:
-        pairs = pairs[: args.max_pairs]
     try:
         backend = get_backend(args.backend)
     except ImportError as e:
@@ -97,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            cal = calibrate(backend, gen(), camera=args.camera, progress=True, total=len(pairs))
+            cal = calibrate(backend, gen(), camera=args.camera, progress=True, total=len(pairs),
+                            pair_names=[f"{a.name} → {b.name}" for a, b in pairs], pair_rule=rule)
     except FeatureError as e:
         return fail(str(e))
     except CalibrationError as e:
@@ -111,6 +135,22 @@ def run(args: argparse.Namespace) -> int:
             plot_calibration(cal, args.plot)
     except OSError as e:
         return fail(f"cannot write {e.filename}: {e.strerror}")
-    how = f"fallback ({cal.fallback})" if cal.fallback else "knee"
-    print(f"camera {cal.camera}, backend {cal.backend}: Δ* = {cal.delta:g} ({how}) from {cal.n_pairs} pairs → {out}")
+    print(summary(cal, out))
     return 0
+
+
+def summary(cal, out: Path) -> str:
+    """What ``fleetwatch calibrate`` prints: Δ* and how it was found, eps, and the pairs used."""
+    how = f"fallback: {cal.fallback}" if cal.fallback else "knee"
+    if cal.knee_from and not cal.fallback:
+        how += f", sought from Δ = {cal.knee_from:g} after the curve's falling start"
+    eps = (f"DBSCAN eps = {cal.eps:.2f} px (mean of {len(cal.eps_per_image)} clean frames' k-distance knees, "
+           f"minPts {cal.eps_min_pts})" if not cal.eps_fallback else
+           f"DBSCAN eps = {cal.eps:.2f} px (fallback: {cal.eps_fallback})")
+    shown = ", ".join(cal.pairs[:8]) + (f", … ({len(cal.pairs)} in all)" if len(cal.pairs) > 8 else "")
+    return "\n".join([
+        f"camera {cal.camera}, backend {cal.backend}: Δ* = {cal.delta:g} ({how}) from {cal.n_pairs} usable pairs",
+        eps,
+        f"pairs ({cal.pair_rule}): {shown}",
+        f"→ {out}",
+    ])

@@ -187,8 +187,11 @@ def test_cli_calibrate(tmp_path, frames, capsys):
     out, plot = tmp_path / "cal.json", tmp_path / "cal.png"
     args = ["calibrate", str(d), "--camera", "front", "--backend", "sift", "--out", str(out), "--plot", str(plot)]
     assert main(args) == 0
-    assert "Δ* =" in capsys.readouterr().out
-    assert load_calibration(out).camera == "front" and plot.exists()
+    printed = capsys.readouterr().out
+    assert "Δ* =" in printed and "DBSCAN eps = " in printed
+    assert "pairs (consecutive files of the folder 'frames'): 000.png → 001.png, 001.png → 002.png" in printed
+    cal = load_calibration(out)
+    assert cal.camera == "front" and plot.exists() and cal.eps is not None and len(cal.pairs) == 2
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("frames/000.png frames/001.png\nframes/001.png\n")
     assert main(args[:1] + [str(pairs)] + args[2:]) == 2
@@ -288,3 +291,19 @@ def test_synthetic_shift_is_exact():
     assert a.shape == b.shape == (48, 56) and np.array_equal(a[:, 8:], b[:, :-8])
     with pytest.raises(CalibrationError, match="shift 40 px"):
         synthetic_shift(img, 40)
+
+
+def test_cli_calibrate_a_clean_run_chooses_pairs_by_pose(tmp_path, capsys):
+    """A run in the dataset format: pairs by the documented rule (here the camera slides sideways)."""
+    from test_dataset import make_runs_dataset
+
+    from fleet.cli import main
+
+    root = make_runs_dataset(tmp_path / "ds")
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", str(root / "reference"), "--camera", "front", "--backend", "orb",
+                 "--out", str(out), "--max-pairs", "4"]) == 0
+    printed = capsys.readouterr().out
+    assert "pairs (pairs chosen by pose (sideways" in printed
+    cal = load_calibration(out)
+    assert len(cal.pairs) == 4 and "sideways" in cal.pair_rule
