@@ -63,10 +63,12 @@ def methods(backends: list[str] | None) -> list[tuple[str, str, str | None]]:
     from detector.pipeline import DEFAULT_CONF
 
     out: list[tuple[str, str, str | None]] = [("paper", "paper", None), ("default", "default", None)]
+    # the paper preset with superpixels standing in for Mask R-CNN (the stand-in it had before): only by --only
+    extra = [("paper + regions", "paper+regions", None)]
     for b in backends if backends is not None else list(BACKENDS):
         if b != DEFAULT_CONF["backend"]:  # the default preset's own backend is the "default" row
             out.append((f"default + {b}", "default", b))
-    return out
+    return out + extra
 
 
 def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, limit: int, threads: int,
@@ -83,8 +85,13 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
     cv2.setNumThreads(threads)
     conf = {"preset": preset, "backend": backend, "limit": limit, "progress": False, "delta_subset": sweep,
             "panels": 6}
+    pconf: dict[str, Any] = {}
+    if "+" in preset:  # "paper+regions": a preset with another segmenter
+        preset, seg = preset.split("+", 1)
+        pconf["segmenter"] = seg
+        conf["preset"] = preset
     try:
-        pipeline = make_pipeline({"preset": preset, "backend": backend, "pipeline": {}})
+        pipeline = make_pipeline({"preset": preset, "backend": backend, "pipeline": pconf})
     except (ConfigError, ImportError, FileNotFoundError, OSError) as e:
         return {"available": False, "reason": str(e).splitlines()[0][:200]}
     scores, trivial, per = [], [], {}
@@ -106,7 +113,7 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
     import resource
 
     return {
-        "available": True, "backend": pipeline.backend.name,
+        "available": True, "backend": pipeline.backend.name, "components": getattr(pipeline, "components", ""),
         "pooled": summarize(scores), "trivial": summarize(trivial, by_group=False),
         "per_dataset": per, "cannot_compare": cannot, "wall_s": wall,
         "ms_per_frame": (sum(a for a, _, _ in ms) / n_cmp) if n_cmp else None,
@@ -118,28 +125,32 @@ def table(results: dict[str, dict[str, Any]], n_frames: int, command: str) -> st
     lines = [f"Command: `{command}`", "",
              f"{n_frames} scored query frames pooled over all datasets; object-level scores are one-to-one box "
              "matching at IoU ≥ 0.3 (definitions: `fleetwatch eval`'s report.md).", "",
-             "| method | backend | P | R | F1 | frame acc. | false alarms / change-free frame | pixel IoU "
-             "| tolerant F1 | cannot compare | ms / frame (compare) | peak RSS MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| method | backend | P | R | F1 | frame acc. | false regions / frame | false alarms / change-free frame "
+             "| pixel IoU | tolerant F1 | cannot compare | ms / frame (compare) | peak RSS MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     trivial = None
     for label, r in results.items():
         if not r.get("available"):
-            lines.append(f"| {label} | not available: {r.get('reason', '?')} |" + " |" * 10)
+            lines.append(f"| {label} | not available: {r.get('reason', '?')} |" + " |" * 11)
             continue
         m = r["pooled"]
         trivial = trivial or r["trivial"]
         ms = "–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.0f}"
         lines.append(
             f"| {label} | {r['backend']} | {fmt(m['object']['precision'])} | {fmt(m['object']['recall'])} | "
-            f"{fmt(m['object']['f1'])} | {fmt(m['frame_accuracy'], True)} | "
+            f"{fmt(m['object']['f1'])} | {fmt(m['frame_accuracy'], True)} | {fmt(m.get('false_regions_per_frame'))} | "
             f"{fmt(m['false_alarms_per_change_free_frame'])} | {fmt(m['pixel']['iou'])} | {fmt(m['tolerant']['f1'])} | "
             f"{r['cannot_compare']} | {ms} | {r['peak_rss_mb']:.0f} |")
     if trivial:
         t = trivial
         lines.append(f"| trivial: one full-frame box | – | {fmt(t['object']['precision'])} | "
                      f"{fmt(t['object']['recall'])} | {fmt(t['object']['f1'])} | {fmt(t['frame_accuracy'], True)} | "
+                     f"{fmt(t.get('false_regions_per_frame'))} | "
                      f"{fmt(t['false_alarms_per_change_free_frame'])} | {fmt(t['pixel']['iou'])} | "
                      f"{fmt(t['tolerant']['f1'])} | – | – | – |")
+    ran = [f"- {label}: {r['components']}" for label, r in results.items() if r.get("components")]
+    if ran:
+        lines += ["", "Components that ran:", *ran]
     return "\n".join(lines)
 
 

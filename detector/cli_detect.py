@@ -81,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
         except CalibrationError as e:
             return _fail(str(e))
         conf["delta"] = cal.delta
+        if cal.eps is not None:
+            conf["eps"] = cal.eps  # the camera's DBSCAN eps, calibrated once (calibration version ≥ 2)
         if args.backend is None:
             args.backend = cal.backend
         elif args.backend != cal.backend:
@@ -109,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, FeatureError) as e:
         return _fail(f"configuration error: {e}")
     report, trace = pipe.compare_traced(images[0], images[1])
+    print(f"components: {pipe.components}", file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(msgspec.json.format(report.to_json(), indent=2).decode())
     elif report.status == "ok":

@@ -28,7 +28,7 @@ import numpy as np
 
 from detector.metrics import DEFINITIONS, FrameScore, score_frame, summarize
 from detector.report import reason_class
-from fleet.conf import merge_conf
+from fleet.conf import ConfigError, merge_conf
 from fleet.dataset import Dataset, DatasetError, GroundTruth, Problem, Run, load_dataset
 
 log = logging.getLogger(__name__)
@@ -390,6 +390,7 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
     result: dict[str, Any] = {
         "dataset": str(ds.root), "name": ds.name, "mode": ds.mode, "preset": conf["preset"],
         "backend": getattr(getattr(pipeline, "backend", None), "name", conf["backend"]),
+        "components": getattr(pipeline, "components", ""),
         "delta": delta, "delta_source": cal["source"], "calibration": cal,
         "selection_limits": {"max_distance_m": conf["max_distance"], "max_angle_deg": conf["max_angle_deg"]},
         "frames_listed_unlabelled": counts.get("unlabelled", 0),
@@ -697,6 +698,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-angle", type=float, default=default_conf["max_angle_deg"],
                         help="reference selection: degrees between optical axes (the paper's o)")
     parser.add_argument("--delta", type=float, default=None, help="use this Δ instead of self-calibrating")
+    parser.add_argument("--weights", metavar="DIR",
+                        help="SuperPoint/SuperGlue weights folder (backend superpoint-superglue; with --preset "
+                             "paper it selects the paper's matcher)")
+    parser.add_argument("--maskrcnn-weights", metavar="FILE",
+                        help="COCO Mask R-CNN state dict (segmenter maskrcnn: the paper's instances)")
+    parser.add_argument("--segmenter", choices=("none", "regions", "maskrcnn"), default=None,
+                        help="segmenter (default: the preset's)")
     parser.add_argument("--sweep", type=int, default=default_conf["delta_subset"],
                         help="frames re-compared over the Δ grid for the F1-vs-Δ plot (0 = no sweep)")
     parser.add_argument("--panels", type=int, default=default_conf["panels"], help="worst frames drawn")
@@ -705,8 +713,37 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def paper_settings(backend: str | None, preset: str, weights: str | None, maskrcnn_weights: str | None,
+                   segmenter: str | None) -> tuple[str | None, dict[str, Any]]:
+    """Backend and pipeline settings from the weight files a user names: the paper's SuperPoint +
+    SuperGlue and Mask R-CNN run when (and only when) their weights are given; ValueError on a mismatch."""
+    pconf: dict[str, Any] = {}
+    if segmenter is not None:
+        pconf["segmenter"] = None if segmenter == "none" else segmenter
+    if weights:
+        if backend is None and preset == "paper":
+            backend = "superpoint-superglue"
+        if backend != "superpoint-superglue":
+            raise ValueError(f"--weights is for backend superpoint-superglue, not {backend or 'the default'}")
+        pconf["backend_conf"] = {"weights_dir": weights}
+    if maskrcnn_weights:
+        if pconf.get("segmenter", "maskrcnn") != "maskrcnn":
+            raise ValueError(f"--maskrcnn-weights is for segmenter maskrcnn, not {segmenter}")
+        pconf["segmenter"] = "maskrcnn"
+        pconf["segmenter_conf"] = {"weights": maskrcnn_weights}
+    return backend, pconf
+
+
 def run(args: argparse.Namespace) -> int:
-    conf = {"preset": args.preset, "backend": args.backend, "limit": args.limit,
+    from detector.features import FeatureError
+
+    try:
+        backend, pconf = paper_settings(args.backend, args.preset, args.weights, args.maskrcnn_weights,
+                                        args.segmenter)
+    except ValueError as e:
+        print(f"fleetwatch eval: {e}", file=sys.stderr)
+        return 2
+    conf = {"preset": args.preset, "backend": backend, "limit": args.limit, "pipeline": pconf or None,
             "max_distance": args.max_distance, "max_angle_deg": args.max_angle, "delta": args.delta,
             "progress": not args.no_progress, "delta_subset": args.sweep, "panels": args.panels}
     out = Path(args.out) if args.out else Path(args.dataset) / f"eval-{args.preset}"
@@ -721,7 +758,15 @@ def run(args: argparse.Namespace) -> int:
     except (DatasetError, EvalError) as e:
         print(f"fleetwatch eval: {e}", file=sys.stderr)
         return 2
+    except ConfigError as e:
+        print(f"fleetwatch eval: configuration error: {e}", file=sys.stderr)
+        return 2
+    except FeatureError as e:  # e.g. weights named but not found: the message says where to get them
+        print(f"fleetwatch eval: {e}", file=sys.stderr)
+        return 2
     m = r["metrics"]
+    if r.get("components"):
+        print(f"components: {r['components']}")
     print(f"{r['name']}: preset {r['preset']}, backend {r['backend']}, Δ={r['delta']:.2f}: "
           f"object P/R/F1 {m['object']['precision']:.3f}/{m['object']['recall']:.3f}/{m['object']['f1']:.3f}, "
           f"frame accuracy {100 * m['frame_accuracy']:.1f} %, false regions/frame "

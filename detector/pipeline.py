@@ -123,13 +123,16 @@ DEFAULT_CONF: dict[str, Any] = {
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The paper, faithfully: bbox overlap, instance rule with margin 1, DBSCAN minPts 5 with knee eps, no
-    # missing pass, no geometric or photometric check. Mask R-CNN needs torchvision and COCO weights that
-    # no registry ships, so the weights-free class-agnostic ``regions`` segmenter stands in; pass
-    # ``segmenter="maskrcnn"`` with ``segmenter_conf={"weights": ...}`` to run the paper's segmenter.
+    # The paper: bbox overlap, instance rule with margin 1, DBSCAN minPts 5 with the camera's calibrated
+    # eps, no missing pass, no geometric or photometric check. Its components run when their weights are
+    # named: backend ``superpoint-superglue`` (``backend_conf={"weights_dir": ...}``) and segmenter
+    # ``maskrcnn`` (``segmenter_conf={"weights": ...}``; needs torchvision). Without them the stand-ins are
+    # the default backend and *no* segmenter (DBSCAN clusters only): superpixels in place of instances made
+    # the instance rule fire on texture (ObChange LivingArea: 52.4 false regions per frame, F1 .049, against
+    # 6.3 and .000 with clusters only; BENCHMARKS.md). ``Pipeline.components`` names what ran.
     "paper": {
         "overlap": "bbox",
-        "segmenter": "regions",
+        "segmenter": None,
         "margin": 1,
         "min_pts": 5,
         "eps": None,
@@ -405,7 +408,28 @@ class Pipeline:
             from detector.segment import get_segmenter
 
             self.segmenter = get_segmenter(self.conf["segmenter"], self.conf["segmenter_conf"])
-        log.info("pipeline preset %r, backend %s, conf %s", preset, self.backend.name, self.conf)
+        log.info("pipeline preset %r (%s), conf %s", preset, self.components, self.conf)
+
+    @property
+    def components(self) -> str:
+        """What this pipeline runs, in words; for ``paper``, which of the paper's components are stand-ins.
+
+        Named in every output of ``fleetwatch eval`` / ``detect``, so a "paper" figure never hides that it
+        ran without the paper's SuperPoint + SuperGlue or Mask R-CNN."""
+        c, be, seg = self.conf, self.backend.name, self.conf["segmenter"]
+        if self.preset != "paper":
+            return (f"{be} keypoints; {c['overlap']} overlap; segmenter {seg or 'none'}; photometric check "
+                    f"{'on' if c['photometric']['enabled'] else 'off'}")
+        matcher = ("SuperPoint + SuperGlue (the paper's)" if be == "superpoint-superglue" else
+                   f"{be} standing in for SuperPoint + SuperGlue (no SuperPoint/SuperGlue weights named)")
+        if seg == "maskrcnn":
+            segs = "Mask R-CNN instances with the paper's rule (the paper's)"
+        elif seg is None:
+            segs = "no segmenter, DBSCAN clusters only, standing in for Mask R-CNN (no Mask R-CNN weights named)"
+        else:
+            segs = f"{seg} segments standing in for Mask R-CNN instances"
+        eps = f"eps {float(c['eps']):.2f} px" if c["eps"] is not None else "eps from the reference frame's knee"
+        return f"{matcher}; {segs}; {c['overlap']} overlap; DBSCAN minPts {c['min_pts']}, {eps}"
 
     @property
     def delta(self) -> float:

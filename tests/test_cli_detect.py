@@ -90,6 +90,13 @@ def test_detect_uses_calibration(files, tmp_path, capsys):
     assert rep["delta"] == 0.3 and rep["backend"] == "sift"  # Δ and backend from the file
     assert main(["detect", files["ref"], files["query"], "--calibration", str(path), "--backend", "orb"]) == 2
     assert "is for backend 'sift', not 'orb'" in capsys.readouterr().err
+    # the paper preset takes the camera's DBSCAN eps from the file and names what ran
+    cal2 = Calibration(camera="front", backend="sift", backend_settings={}, deltas=[0.0], curve=[1.0],
+                       band_min=[1.0], band_max=[1.0], delta=0.3, n_pairs=4, eps=6.25)
+    save_calibration(cal2, path)
+    main(["detect", files["ref"], files["query"], "--calibration", str(path), "--preset", "paper"])
+    out = capsys.readouterr().out
+    assert "components: sift standing in for SuperPoint + SuperGlue" in out and "eps 6.25 px" in out
 
 
 def test_detect_weights_select_the_paper_stack_and_missing_files_are_named(files, tmp_path):

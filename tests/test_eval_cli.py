@@ -55,3 +55,30 @@ def test_eval_cli_end_to_end(tmp_path: Path, mode: str) -> None:
     report = (out / "report.md").read_text()
     assert "## Definitions" in report and "trivial full-frame box" in report
     assert len(m["delta_sweep"]) == 10 and (out / "f1_vs_delta.png").is_file()
+
+
+def test_eval_paper_preset_names_its_stand_ins(tmp_path: Path) -> None:
+    """Without SuperPoint/SuperGlue or Mask R-CNN weights the paper preset runs stand-ins, and says so in
+    the CLI line, report.md and metrics.json; its eps is the camera's calibrated one."""
+    root = make_runs_dataset(tmp_path / "ds")
+    out = tmp_path / "report"
+    p = _eval(str(root), "--preset", "paper", "--backend", "sift", "--out", str(out), "--limit", "4",
+              "--sweep", "0", "--panels", "0", "--threads", "1")
+    assert p.returncode == 0, p.stderr
+    stand_in = "sift standing in for SuperPoint + SuperGlue (no SuperPoint/SuperGlue weights named)"
+    assert f"components: {stand_in}" in p.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["components"].startswith(stand_in) and "standing in for Mask R-CNN" in m["components"]
+    assert f"eps {m['calibration']['eps']:.2f} px" in m["components"]
+    assert f"components that ran: {stand_in}" in (out / "report.md").read_text()
+
+
+def test_eval_weights_options_are_checked(tmp_path: Path, capsys) -> None:
+    root = make_runs_dataset(tmp_path / "ds", n_ref=3, n_query=3)
+    assert main(["eval", str(root), "--backend", "sift", "--weights", str(tmp_path)]) == 2
+    assert "--weights is for backend superpoint-superglue, not sift" in capsys.readouterr().err
+    assert main(["eval", str(root), "--segmenter", "regions", "--maskrcnn-weights", str(tmp_path / "m.pth")]) == 2
+    assert "--maskrcnn-weights is for segmenter maskrcnn, not regions" in capsys.readouterr().err
+    # the paper's matcher is selected by naming its weights; a folder without them is a clear error
+    assert main(["eval", str(root), "--preset", "paper", "--weights", str(tmp_path), "--no-progress"]) == 2
+    assert "superpoint_v1.pth" in capsys.readouterr().err

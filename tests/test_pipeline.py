@@ -115,12 +115,28 @@ def test_paper_preset_runs_the_papers_steps():
     pipe = Pipeline("paper", backend="sift")
     assert pipe.conf["overlap"] == "bbox" and pipe.conf["margin"] == 1 and pipe.conf["min_pts"] == 5
     assert pipe.conf["missing"] is False and pipe.conf["photometric"]["enabled"] is False
+    # no Mask R-CNN weights named: no segmenter (clusters only), and the stand-ins are named
+    assert pipe.conf["segmenter"] is None and pipe.segmenter is None
+    assert pipe.components.startswith("sift standing in for SuperPoint + SuperGlue")
+    assert "no segmenter, DBSCAN clusters only, standing in for Mask R-CNN" in pipe.components
     p = make_pair("added", scene="astronaut", seed=0, size=SIZE)
     r, trace = pipe.compare_traced(p.ref, p.query)
     assert r.status == "ok" and r.n_inliers == r.n_matches  # bbox overlap keeps every match
-    assert trace.labels is not None and trace.selected  # segmented, instance rule applied
+    assert {x.kind for x in r.regions} <= {"cluster"} and trace.eps is not None
+    # uncalibrated: eps is the reference frame's k-distance knee, not the query's unmatched points'
+    from detector.calibrate import dbscan_eps
+
+    assert trace.eps == pytest.approx(dbscan_eps(pipe.extract(p.ref).keypoints, k=5))
+    # a calibrated eps is used as given, for every frame
+    fixed = Pipeline("paper", backend=pipe.backend, conf={"eps": 4.5})
+    assert fixed.compare_traced(p.ref, p.query)[1].eps == 4.5 and "eps 4.50 px" in fixed.components
+    # the superpixel stand-in is still available by name, with the instance rule applied to its segments
+    seg = Pipeline("paper", backend=pipe.backend, conf={"segmenter": "regions"})
+    r, trace = seg.compare_traced(p.ref, p.query)
+    assert trace.labels is not None and trace.selected
     assert {x.kind for x in r.regions} <= {"segment", "cluster"}
     assert max(box_iou(x.bbox, p.boxes()[0]) for x in r.regions) > 0.1
+    assert "regions segments standing in for Mask R-CNN instances" in seg.components
 
 
 def test_different_resolution_is_rescaled(sift_pipe):
