@@ -1,21 +1,38 @@
-"""Self-calibration of the match threshold Δ per camera (the paper's method), and DBSCAN's eps.
+"""Self-calibration per camera (the paper's method): the match threshold Δ and DBSCAN's eps.
 
-For N pairs of consecutive, horizontally shifted frames, and each Δ in 0.0, 0.1, …, 0.9: keep the matches
-above Δ, take the displacement length ``d = ‖kp_ref[i] − kp_query[j]‖`` of each, and score the pair with
-``cv / mp`` — the coefficient of variation of the displacements (σ/μ: small when every match moves the
-same way, as the true matches of a pure shift do) divided by the number of matches mp. The curve is the
-mean score over the usable pairs; Δ* is its knee.
+**Δ.** For N clean pairs and each Δ in 0.0, 0.1, …, 0.9: keep the matches above Δ, take the displacement
+length ``d = ‖kp_ref[i] − kp_query[j]‖`` of each, and score the pair with ``cv / mp`` — the coefficient of
+variation of the displacements (σ/μ: small when every match moves the same way, as the true matches of a
+horizontal shift do) divided by the number of matches mp. The curve is the mean score over the usable
+pairs (min/max over pairs kept as the band of the paper's figure); Δ* is its knee, found by Kneedle
+exactly as the paper uses it (``find_knee``: ``curve="convex", direction="increasing", online=False``, over
+the whole sweep; the paper's three published curves give its 0.6 / 0.5 / 0.5). A curve that cannot hold a
+knee — flat within ``FLAT_REL``, a range within ``NOISE_SE`` standard errors of the pairs' scatter, or not
+rising — falls back to the backend's default Δ, and ``Calibration.fallback`` says why. A steep falling
+start (``DIP_REL``: a backend whose Δ = 0 keeps every wrong match, e.g. SIFT's ``1 − ratio``) is skipped
+and recorded in ``knee_from``.
 
-Shape of the curve and the knee's arguments: raising Δ removes wrong matches first (cv falls a little) and
-then, past the matcher's sweet spot, the true ones (mp collapses), so ``cv / mp`` grows slowly and then
-steeply — an *increasing, convex* curve (on synthetic pairs with many wrong matches at Δ = 0 it first
-dips; the knee is sought from the curve's minimum to its maximum, see ``find_knee``).
-``kneed.KneeLocator(curve="convex", direction="increasing")`` finds the point of maximum curvature where
-the steep rise begins: the largest Δ before the match count collapses, i.e. as strict as possible while
-keeping the matches. (On the 17 real TUM frames: SIFT Δ* = 0.6, ORB Δ* = 0.4.)
+**Which pairs** (``choose_pairs``, measured by ``benchmarks/calibration_pairs.py`` on real frames, see
+BENCHMARKS.md "Self-calibration"):
+1. clean-run pairs whose relative pose is a sideways translation or a pure yaw (``pair_motion``), when at
+   least ``MIN_PAIRS`` qualify — the paper's "image pairs with a horizontal shift";
+2. otherwise frames i, i + 1 of the clean run. Neither the real robot run (ObChange LivingArea, 6 views)
+   nor the simulator's runs (the robot drives forward) has a single pose-chosen pair, so this is what
+   robots' runs get; on real frames its knee does separate right from wrong matches (TUM fr3, XFeat +
+   LighterGlue: match precision 0.904 at Δ = 0 → 0.979 at Δ* = 0.6; SIFT 0.714 → 0.995).
+Exact synthetic shifts of one frame (``synthetic_shift``: every correct match moves by the same vector)
+were measured and are not used: both images share the same pixels, so there are almost no wrong matches
+(precision 0.94–1.0 at Δ = 0) and the curve has no knee (noise for XFeat, falling for SIFT). A user's own
+pairs (``fleetwatch calibrate PAIRS``) are used as given.
+
+**eps** (``calibrate_eps``): once per camera, the mean of the clean frames' k-distance knees (k = minPts),
+as the paper's Algorithm 1 does ("average Eps … for some random images"), stored in the calibration file
+beside Δ and used for every frame of the camera. Recomputed per frame from the query's own unmatched
+points, the knee found more clusters — all false — on change-free simulated pairs (per pair: ORB 4.8 vs 0.0,
+XFeat + LighterGlue 8.2 vs 3.3, SIFT 2.3 vs 2.0; ``benchmarks/calibration_eps.py``).
 
 One ``match`` per pair at Δ = 0, thresholded for every Δ (the Matches contract): a sweep costs one
-matching pass per pair.
+matching pass per pair. The file format is ``Calibration`` (version 2; version-1 files, Δ only, are read).
 """
 
 from __future__ import annotations
@@ -467,7 +484,8 @@ def calibrate_eps(keypoint_sets: Iterable[np.ndarray | Features], min_pts: int =
 
     Each clean frame's keypoints give one knee of the sorted k-distance curve (``kdistance_knee``, k =
     minPts); eps is their mean. Recomputing it per frame from that frame's unmatched points (what the
-    paper does not do) finds clusters even in uniform random points, i.e. alarms on change-free frames.
+    paper does not do) puts the knee among the noise points themselves: more false clusters on
+    change-free frames (module docstring).
     """
     knees, n = [], 0
     for pts in keypoint_sets:
