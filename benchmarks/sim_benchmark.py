@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -107,13 +108,16 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
         ms.append((r["timings_ms"].get("compare_total", {}).get("total", 0.0),
                    r["extract_ms"].get("total", 0.0), r["timings_ms"].get("compare_total", {}).get("n", 0)))
         per[ds.name] = {"delta": r["delta"], "delta_source": r["delta_source"], "f1": r["metrics"]["object"]["f1"],
+                        "eps": (r.get("calibration") or {}).get("eps"),
                         "frames": r["frames_scored"], "cannot_compare": r["cannot_compare"],
                         "problems": len(r["problems"])}
     n_cmp = sum(n for _, _, n in ms)
     import resource
 
     return {
-        "available": True, "backend": pipeline.backend.name, "components": getattr(pipeline, "components", ""),
+        "available": True, "backend": pipeline.backend.name,
+        # eps is calibrated per dataset (camera): its value is in the per-dataset table, not here
+        "components": re.sub(r"eps [0-9.]+ px", "eps calibrated per dataset", getattr(pipeline, "components", "")),
         "pooled": summarize(scores), "trivial": summarize(trivial, by_group=False),
         "per_dataset": per, "cannot_compare": cannot, "wall_s": wall,
         "ms_per_frame": (sum(a for a, _, _ in ms) / n_cmp) if n_cmp else None,
@@ -163,10 +167,13 @@ def breakdown(label: str, r: dict[str, Any]) -> str:
         for k, v in m[key].items():
             lines.append(f"| {title}: {k} | {fmt(v['recall'])} | {v['n']} |")
     lines += ["", *group_table(m)]
-    lines += ["", "| dataset | Δ | Δ source | F1 | frames | cannot compare |", "|---|---|---|---|---|---|"]
+    lines += ["", "| dataset | Δ | Δ source | DBSCAN eps px | F1 | frames | cannot compare |",
+              "|---|---|---|---|---|---|---|"]
     for name, d in r["per_dataset"].items():
         cc = "; ".join(f"{k}: {n}" for k, n in d["cannot_compare"].items()) or "0"
-        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {fmt(d['f1'])} | {d['frames']} | {cc} |")
+        eps = "–" if d.get("eps") is None else f"{d['eps']:.2f}"
+        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {eps} | {fmt(d['f1'])} | {d['frames']} "
+                     f"| {cc} |")
     return "\n".join(lines)
 
 

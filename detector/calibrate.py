@@ -294,7 +294,7 @@ def choose_pairs(poses: Sequence[Any], n: int, step: int = 1, usable: Sequence[b
         idx = np.unique(np.linspace(0, len(cand) - 1, n).round().astype(int))
         cand = [cand[k] for k in idx]
     why = "no pose" if all(p is None for p in poses) else f"{len(chosen)} pose-chosen shifted pair(s)"
-    return cand, f"frames i, i+{step} of the clean run ({why}; real small-baseline pairs)"
+    return cand, f"pairs of frames i, i+{step} of the clean run ({why}; real small-baseline pairs)"
 
 
 SHIFTS_PX = (4, 8, 16, 32)

@@ -269,7 +269,7 @@ def test_pairs_are_chosen_by_pose_else_consecutive():
 
     forward = [pose(0.1 * i, 0.0) for i in range(8)]
     pairs, rule = choose_pairs(forward, 4)
-    assert rule.startswith("frames i, i+1") and "0 pose-chosen" in rule
+    assert rule.startswith("pairs of frames i, i+1") and "0 pose-chosen" in rule
     assert len(pairs) == 4 and all(j == i + 1 for i, j in pairs)
     sideways = [pose(0.0, -0.1 * i) for i in range(8)]  # moving along the camera's x (right) axis
     assert pair_motion(0, 1, sideways[0], sideways[1]).kind == "sideways"

@@ -127,7 +127,7 @@ def test_calibration_queryable_and_caches_survive_a_restart(served):
     assert set(cal) == {"front"} and cal["front"]["backend"] == "orb" and 0 <= cal["front"]["delta"] < 1
     # DBSCAN's eps is calibrated once per camera and stored beside Δ, with the pairs and the rule used
     assert cal["front"]["version"] == 2 and cal["front"]["eps"] > 0 and len(cal["front"]["pairs"]) == 4
-    assert cal["front"]["pair_rule"].startswith(("pairs chosen by pose", "frames i, i+1"))
+    assert cal["front"]["pair_rule"].startswith(("pairs chosen by pose", "pairs of frames i, i+1"))
     feats = list(run.parent.glob("clean.mcap.features-orb-*.msgpack"))
     calib = list(run.parent.glob("clean.mcap.calib-orb-*.json"))
     assert len(feats) == 1 and len(calib) == 1
