@@ -6,7 +6,7 @@ its matched ones by ``margin`` (``segment`` regions, their points removed); the 
 points in the overlap are clustered with DBSCAN (minPts 5; eps calibrated once per camera, the mean of the
 clean frames' k-distance knees, ``detector.calibrate.calibrate_eps``, given as ``eps``) → ``cluster`` regions.
 Without a calibrated eps, the knee of the *reference* frame's keypoints stands in (a clean frame, the same
-estimator; never the query's unmatched points, whose knee finds clusters in uniform noise).
+estimator; never the query's unmatched points, whose knee lies among the noise points themselves).
 
 Our default (preset ``default``) keeps that skeleton and fixes what failed on real robot data (NOTES.md):
 - geometric overlap: a MAGSAC homography fitted to the matches above Δ; then every mutual candidate (any
