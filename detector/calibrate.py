@@ -78,16 +78,11 @@ class Calibration(msgspec.Struct):
     knee_from: float = 0.0  # Δ where the knee search started (> 0 after a falling start, ``search_start``)
     pair_rule: str = ""  # how the pairs were chosen (e.g. "sideways/yaw by pose", "consecutive frames")
     pairs: list[str] = []  # the pairs used, "ref → query" names
-    eps: float | None = None  # DBSCAN eps for this camera, px (None in version-1 files)
+    eps: float | None = None  # DBSCAN eps for this camera, px (None in version-1 files: the pipeline then
+    # takes the reference frame's k-distance knee, ``Pipeline._cluster_regions``)
     eps_per_image: list[float] = []  # the per-image k-distance knees eps averages
     eps_min_pts: int = 5  # k of the k-distance (DBSCAN minPts)
     eps_fallback: str = ""  # why eps is EPS_FALLBACK_PX (empty when calibrated)
-
-    def eps_or_fallback(self) -> tuple[float, str]:
-        """eps to use and, when it is not calibrated, why (a version-1 file has none)."""
-        if self.eps is None:
-            return EPS_FALLBACK_PX, f"calibration version {self.version} has no DBSCAN eps"
-        return float(self.eps), self.eps_fallback
 
 
 CALIBRATION_VERSION = 2

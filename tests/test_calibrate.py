@@ -11,7 +11,6 @@ import pytest
 
 from detector.calibrate import (
     DELTAS,
-    EPS_FALLBACK_PX,
     CalibrationError,
     calibrate,
     curve_shape,
@@ -107,6 +106,8 @@ def test_calibration_is_deterministic_and_lands_on_the_bend(sift, frames):
     k = a.deltas.index(a.delta)
     lo = int(np.nanargmin(y))
     assert lo < k < 9
+    # SIFT at Δ = 0 keeps every wrong match: the steep falling start is skipped and recorded
+    assert a.knee_from == a.deltas[lo] > 0
     # where it bends: the curve rises much faster after Δ* than between its minimum and Δ*
     slope_before = (y[k] - y[lo]) / (k - lo)
     slope_after = np.nanmax(np.diff(y[k:]))
@@ -240,9 +241,7 @@ def test_calibration_file_version_2_and_old_files(sift, frames, tmp_path):
     old["version"] = 1
     path.write_text(json.dumps(old))
     v1 = load_calibration(path)
-    assert v1.version == 1 and v1.delta == cal.delta and v1.eps is None
-    eps, why = v1.eps_or_fallback()
-    assert eps == EPS_FALLBACK_PX and "version 1 has no DBSCAN eps" in why
+    assert v1.version == 1 and v1.delta == cal.delta and v1.eps is None and v1.pairs == []
     old["version"] = 7
     path.write_text(json.dumps(old))
     with pytest.raises(CalibrationError, match="version 7 is not one this fleetwatch reads"):
