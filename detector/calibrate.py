@@ -77,7 +77,7 @@ class Calibration(msgspec.Struct):
     version: int = 2  # 1: Δ only; 2: + the knee's search start, DBSCAN eps, the pairs used
     knee_from: float = 0.0  # Δ where the knee search started (> 0 after a falling start, ``search_start``)
     pair_rule: str = ""  # how the pairs were chosen (e.g. "sideways/yaw by pose", "consecutive frames")
-    pairs: list[str] = []  # the pairs used, "ref → query" names
+    pairs: list[str] = []  # the usable pairs (the curve's), "ref → query" names
     eps: float | None = None  # DBSCAN eps for this camera, px (None in version-1 files: the pipeline then
     # takes the reference frame's k-distance knee, ``Pipeline._cluster_regions``)
     eps_per_image: list[float] = []  # the per-image k-distance knees eps averages
@@ -319,11 +319,14 @@ def calibrate(
 ) -> Calibration:
     """Self-calibrate Δ and DBSCAN's eps for ``camera`` from clean pairs (images or ``Features``).
 
-    eps comes from the pairs' own clean frames (``calibrate_eps``, each frame once). Fallback (recorded in
+    ``pair_names`` (one per given pair) and ``pair_rule`` say which pairs and why; the usable ones are
+    recorded in ``Calibration.pairs``. eps comes from the pairs' own clean frames (``calibrate_eps``, each
+    frame once). Fallback (recorded in
     ``Calibration.fallback``, with a warning): fewer than 2 usable pairs, or a curve that cannot hold a
     knee (``curve_shape``) or has none → the backend's default Δ (``default_delta``).
     """
     rows = []
+    used: list[str] = []  # names of the usable pairs
     seen: dict[int, Features] = {}
     it = pairs
     if progress:
@@ -343,6 +346,8 @@ def calibrate(
             log.info("pair %d unusable: %d matches at Δ=0", n_seen, len(matches))
             continue
         rows.append(s)
+        if n_seen <= len(pair_names):
+            used.append(pair_names[n_seen - 1])
     if n_seen == 0:
         raise CalibrationError("no frame pairs given")
     fallback = ""
@@ -390,7 +395,7 @@ def calibrate(
         fallback=fallback,
         knee_from=knee_from,
         pair_rule=pair_rule,
-        pairs=list(pair_names),
+        pairs=used,
         eps=ecal.eps,
         eps_per_image=ecal.per_image,
         eps_min_pts=min_pts,
