@@ -126,11 +126,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The paper: bbox overlap, instance rule with margin 1, DBSCAN minPts 5 with the camera's calibrated
     # eps, no missing pass, no geometric or photometric check. Its components run when their weights are
     # named: backend ``superpoint-superglue`` (``backend_conf={"weights_dir": ...}``) and segmenter
-    # ``maskrcnn`` (``segmenter_conf={"weights": ...}``; needs torchvision). Without them the stand-ins are
-    # the default backend and *no* segmenter (DBSCAN clusters only): superpixels in place of instances made
-    # the instance rule fire on texture (ObChange LivingArea: 52.4 false regions per frame, F1 .049, against
-    # 6.3 and .000 with clusters only; BENCHMARKS.md). ``Pipeline.components`` names what ran.
+    # ``maskrcnn`` (``segmenter_conf={"weights": ...}``; needs torchvision). Without them, stand-ins chosen
+    # by measurement (BENCHMARKS.md): ALIKED + LightGlue for the matcher (a learned detector-descriptor and
+    # SuperGlue's successor, the most precise backend under known warps, .990; on ObChange LivingArea with
+    # this preset F1 .037 and 1.3 false regions per frame, against .000 and 6.3 with XFeat + LighterGlue),
+    # and *no* segmenter (DBSCAN clusters only): superpixels in place of instances made the instance rule
+    # fire tens of times per frame (ObChange, XFeat: 52.4 false regions per frame, F1 .049, against 6.3 and
+    # .000 with clusters only). ``Pipeline.components`` names what ran.
     "paper": {
+        "backend": "aliked-lightglue",
         "overlap": "bbox",
         "segmenter": None,
         "margin": 1,
