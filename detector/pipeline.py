@@ -130,9 +130,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # by measurement (BENCHMARKS.md): ALIKED + LightGlue for the matcher (a learned detector-descriptor and
     # SuperGlue's successor, the most precise backend under known warps, .990; on ObChange LivingArea with
     # this preset F1 .037 and 1.3 false regions per frame, against .000 and 6.3 with XFeat + LighterGlue),
-    # and *no* segmenter (DBSCAN clusters only): superpixels in place of instances made the instance rule
-    # fire tens of times per frame (ObChange, XFeat: 52.4 false regions per frame, F1 .049, against 6.3 and
-    # .000 with clusters only). ``Pipeline.components`` names what ran.
+    # and *no* segmenter (DBSCAN clusters only, the paper's step after the instances): superpixels in place
+    # of instances make the instance rule fire 12-15x as often (false regions per frame, ALIKED: 7.8 vs
+    # 0.66 simulated, 19.4 vs 1.3 ObChange), though they also find more (F1 .157 vs .045, .135 vs .037);
+    # ``segmenter="regions"`` runs them. ``Pipeline.components`` names what ran.
     "paper": {
         "backend": "aliked-lightglue",
         "overlap": "bbox",
