@@ -62,7 +62,8 @@ def methods(backends: list[str] | None) -> list[tuple[str, str, str | None]]:
     from detector.features import BACKENDS
     from detector.pipeline import DEFAULT_CONF
 
-    out: list[tuple[str, str, str | None]] = [("paper", "paper", None), ("default", "default", None)]
+    out: list[tuple[str, str, str | None]] = [("paper", "paper", None), ("default", "default", None),
+                                              ("homography", "homography", None)]  # the first default
     for b in backends if backends is not None else list(BACKENDS):
         if b != DEFAULT_CONF["backend"]:  # the default preset's own backend is the "default" row
             out.append((f"default + {b}", "default", b))

@@ -639,7 +639,8 @@ def render_report(r: dict[str, Any]) -> str:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", help="dataset directory (docs/dataset.md)")
-    parser.add_argument("--preset", choices=("default", "paper"), default="default")
+    parser.add_argument("--preset", choices=("default", "homography", "paper"), default="default",
+                        help="default (parallax-tolerant), homography (the first default), paper")
     parser.add_argument("--backend", default=None, help="keypoint backend (default: the preset's)")
     parser.add_argument("--out", default=None, help="report directory (default: DATASET/eval-PRESET)")
     parser.add_argument("--limit", type=int, default=0, help="score at most N query frames, spread evenly")

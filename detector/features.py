@@ -144,6 +144,11 @@ class Backend(ABC):
     def match(self, ref: Features, query: Features) -> Matches:
         """All mutual matches ``ref → query`` with their confidences (thresholded later by Δ)."""
 
+    def dense(self, image: np.ndarray) -> Any:
+        """The backend's dense descriptor map of ``image`` (``detector.registration.DenseMap``), or None when
+        the backend has none (then registration uses H alone and no descriptor evidence)."""
+        return None
+
     def check_pair(self, ref: Features, query: Features) -> None:
         for f, role in ((ref, "reference"), (query, "query")):
             if f.backend != self.name:

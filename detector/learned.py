@@ -317,6 +317,26 @@ class XFeatLighterGlue(_LightGlueBackend):
         out = self._extractor.detectAndCompute(image)[0]
         return out["keypoints"], out["scores"], out["descriptors"]
 
+    def dense(self, image: np.ndarray) -> Any:
+        """XFeat's dense 64-D descriptor map (1/8 resolution, L2-normalised per cell) of the whole image.
+
+        XFeat resizes its input to multiples of 32 (bilinear, so the grid spans the whole image); the map's
+        ``size`` is that network input size. The same network as ``extract``: descriptors of one image
+        compare with the other's as the sparse ones do (grey + instance norm: gain and offset cancel)."""
+        import torch
+        import torch.nn.functional as F
+
+        from detector.registration import DenseMap
+
+        tensor, _, _ = self._prepare(image, rgb=False)
+        h, w = tensor.shape[-2:]
+        h32, w32 = max(32, (h // 32) * 32), max(32, (w // 32) * 32)
+        tensor = F.interpolate(tensor, (h32, w32), mode="bilinear", align_corners=False)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.conf["bf16"]):
+            feats, _, _ = self._extractor.net(tensor)
+        feats = F.normalize(feats.float(), dim=1)
+        return DenseMap(np.ascontiguousarray(feats[0].numpy(), np.float32), (int(w32), int(h32)))
+
 
 class AlikedLightGlue(_LightGlueBackend):
     """ALIKED-n16 sub-pixel keypoints (128-D, deformable descriptor sampling) matched by LightGlue."""

@@ -68,7 +68,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from detector.evidence import change_map, colour_corrected
 from detector.features import Backend, FeatureError, Features, Matches, get_backend
+from detector.regions import DEFAULT_CONF as REGIONS_CONF
 from detector.report import Region, Report, cannot_compare
 from fleet.conf import ConfigError, merge_conf
 
@@ -78,6 +80,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "backend": "xfeat-lighterglue",  # keypoint backend name (detector.features.BACKENDS)
     "backend_conf": None,  # backend settings (None = the backend's defaults)
     "delta": None,  # match threshold Δ; None = the backend's default (a calibration file sets it)
+    "method": "parallax",  # parallax (registration + verified regions) | homography (the first default) | paper
     "overlap": "geometric",  # bbox (paper) | geometric (RANSAC model; inliers replace the matches)
     "model": "homography",  # geometric overlap's model: homography | fundamental
     "ransac_px": 3.0,  # RANSAC (MAGSAC) inlier threshold, px
@@ -94,6 +97,12 @@ DEFAULT_CONF: dict[str, Any] = {
     "min_inliers": 10,  # geometric overlap: fewer inliers → cannot_compare
     "min_overlap": 0.05,  # overlap below this share of the query → cannot_compare
     "max_region_frac": 0.35,  # a region larger than this share of the overlap is split or dropped
+    # parallax method (registration.py): k nearest static matches' residuals within radius px, and points along
+    # the epipolar line within ±reach px (0 = off), as each cell's counterpart hypotheses
+    # flow_px: residual alignment by dense flow up to this many px where forward-backward consistent within
+    # flow_fb px (0 = off)
+    "registration": {"k": 8, "radius": 96.0, "reach": 48.0, "flow_px": 24.0, "flow_fb": 2.0},
+    "regions": dict(REGIONS_CONF),  # parallax method: proposals and their verification (regions.py)
     "photometric": {
         "enabled": True,  # dense comparison with the warped reference (needs a homography)
         "scale": 0.5,  # working scale of the change map (0.5: 320×240 for a 640×480 frame)
@@ -126,6 +135,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # no registry ships, so the weights-free class-agnostic ``regions`` segmenter stands in; pass
     # ``segmenter="maskrcnn"`` with ``segmenter_conf={"weights": ...}`` to run the paper's segmenter.
     "paper": {
+        "method": "paper",
         "overlap": "bbox",
         "segmenter": "regions",
         "margin": 1,
@@ -136,8 +146,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         "guided": False,
         "photometric": {"enabled": False},
     },
-    # Our improvements (see the module docstring); chosen by measurements on synthetic pairs.
+    # The default: parallax-tolerant registration, photometric + descriptor + keypoint evidence, verified
+    # object-level regions (detector.registration / evidence / regions); chosen on real revisits.
     "default": {
+        "method": "parallax",
+        "overlap": "geometric",
+        "segmenter": None,
+        "missing": True,
+        "photometric": {"enabled": True},
+    },
+    # The first landing's default (one homography, thresholded change map), kept to measure against.
+    "homography": {
+        "method": "homography",
         "overlap": "geometric",
         "segmenter": None,
         "missing": True,
@@ -171,7 +191,17 @@ def _check_conf(c: dict[str, Any]) -> None:
     def num(v: Any) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool)
 
+    need(c["method"] in ("parallax", "homography", "paper"), "method", "'parallax', 'homography' or 'paper'")
     need(c["overlap"] in ("bbox", "geometric"), "overlap", "'bbox' or 'geometric'")
+    need(c["method"] != "parallax" or c["overlap"] == "geometric", "overlap", "'geometric' for method 'parallax'")
+    rg = c["registration"]
+    if not (isinstance(rg["k"], int) and rg["k"] >= 0 and num(rg["radius"]) and rg["radius"] > 0
+            and num(rg["reach"]) and rg["reach"] >= 0 and num(rg["flow_px"]) and rg["flow_px"] >= 0
+            and num(rg["flow_fb"]) and rg["flow_fb"] > 0):
+        raise ConfigError(f"pipeline: registration.k must be an integer ≥ 0, radius > 0, reach ≥ 0; got {rg!r}")
+    for k, v in c["regions"].items():
+        if not num(v) or v < 0 or not np.isfinite(v):
+            raise ConfigError(f"pipeline: regions.{k} must be a finite number ≥ 0, got {v!r}")
     need(c["model"] in ("homography", "fundamental"), "model", "'homography' or 'fundamental'")
     need(c["delta"] is None or (num(c["delta"]) and 0 <= c["delta"] < 1), "delta", "None or a number in [0, 1)")
     need(isinstance(c["margin"], int) and not isinstance(c["margin"], bool), "margin", "an integer")
@@ -275,93 +305,6 @@ def _dbscan(pts: np.ndarray, eps: float, min_pts: int) -> np.ndarray:
     if len(pts) < min_pts:
         return np.full(len(pts), -1)
     return DBSCAN(eps=eps, min_samples=min_pts).fit(pts).labels_
-
-
-def chromaticity(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two-channel chromaticity (b, r share of b + g + r) and the brightness sum, float32.
-
-    Chromaticity ignores gain changes and, largely, shadows (they darken all channels alike)."""
-    f = bgr.astype(np.float32)
-    tot = f.sum(axis=2) + 1e-3
-    return np.stack([f[:, :, 0] / tot, f[:, :, 2] / tot], axis=2), tot
-
-
-def colour_corrected(ref: np.ndarray, query: np.ndarray, valid: np.ndarray, step: int = 3) -> np.ndarray:
-    """``ref`` mapped per channel by the affine map (gain, offset) that best explains ``query``.
-
-    Fitted by least squares over (a grid subsample of) the valid pixels, refitted without the worst 20 %
-    (the changes), so a global exposure, offset or white-balance change leaves no colour difference."""
-    sub = valid[::step, ::step]
-    out = np.empty(ref.shape, np.float32)
-    for ch in range(3):
-        r = ref[::step, ::step, ch][sub].astype(np.float32)
-        q = query[::step, ::step, ch][sub].astype(np.float32)
-        a, b = 1.0, 0.0
-        keep = slice(None)
-        for _ in range(2):
-            rk, qk = r[keep], q[keep]
-            if len(rk) < 50 or rk.std() < 1:
-                break
-            a = float(((rk - rk.mean()) * (qk - qk.mean())).mean() / rk.var())
-            b = float(qk.mean() - a * rk.mean())
-            res = np.abs(a * r + b - q)
-            keep = res <= np.partition(res, int(0.8 * (len(res) - 1)))[int(0.8 * (len(res) - 1))]
-        out[:, :, ch] = a * ref[:, :, ch] + b
-    return np.clip(out, 0, 255)
-
-
-def change_map(query: np.ndarray, ref_warped: np.ndarray, valid: np.ndarray, p: dict[str, Any],
-               search: int | None = None, ref_corrected: np.ndarray | None = None) -> np.ndarray:
-    """Per-pixel change in [0, 1] between two aligned BGR uint8 images (same size, working scale).
-
-    Two lighting-robust cues, the larger one counts:
-    - texture: ``1 − NCC_c`` of the grey images in a window, with the noise floor ``c`` added to the
-      (co)variances so that flat vs flat reads as "same" and texture vs flat as "changed"; gain and
-      offset cancel exactly;
-    - colour: the difference of chromaticities (``chroma`` = full change), after removing the frame's
-      median colour cast; ignored where either pixel is too dark for its colour to mean anything.
-    The minimum over ±``search`` px shifts of the reference forgives misregistration and parallax.
-    ``ref_corrected``: the reference after ``colour_corrected`` (computed here when not given).
-    """
-    k = (p["window"], p["window"])
-    c2 = float(p["noise"]) ** 2
-
-    def box(a: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(a, -1, k, borderType=cv2.BORDER_REFLECT)
-
-    gq = cv2.cvtColor(query, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    gr_all = cv2.cvtColor(ref_warped, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    mq = box(gq)
-    vq = np.maximum(box(gq * gq) - mq * mq, 0) + c2
-    use_colour = float(p["chroma"]) > 0 and valid.sum() > 100
-    if use_colour:
-        cq, tq = chromaticity(query)
-        if ref_corrected is None:
-            ref_corrected = colour_corrected(ref_warped, query, valid)
-        cr_all, tr_all = chromaticity(ref_corrected)
-        bright = (tq > p["min_brightness"]) & (tr_all > p["min_brightness"]) & valid
-        cq = box(cq)
-    best = None
-    s = int(p["search"] if search is None else search)
-    for dy in range(-s, s + 1):
-        for dx in range(-s, s + 1):
-            def shift(a: np.ndarray, dy: int = dy, dx: int = dx) -> np.ndarray:
-                return np.roll(a, (dy, dx), axis=(0, 1)) if (dx or dy) else a
-
-            gr = shift(gr_all)
-            mr = box(gr)
-            vr = np.maximum(box(gr * gr) - mr * mr, 0) + c2
-            cov = box(gq * gr) - mq * mr + c2
-            ch = 1.0 - cov / np.sqrt(vq * vr)
-            if use_colour:
-                d = cq - box(shift(cr_all))
-                dc = np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2) / float(p["chroma"])
-                dc[~(bright & shift(bright))] = 0.0
-                ch = np.maximum(ch, dc)
-            best = ch if best is None else np.minimum(best, ch)
-    ch = np.clip(best, 0.0, 1.0)
-    ch[~valid] = 0.0
-    return ch
 
 
 class Pipeline:
@@ -514,6 +457,11 @@ class Pipeline:
         fields["overlap"] = ov.polygon
         trace.overlap_mask = ov.mask
         trace.homography = ov.homography
+        if c["method"] == "parallax":
+            if ov.homography is None:
+                return cannot_compare("no usable homography between the views (degenerate or folded fit)",
+                                      **fields)
+            return self._compare_parallax(ref, query, rf, qf, matches, all_matches, ov, fields, timings, trace)
         if c["guided"] and ov.homography is not None and all_matches is not None:
             ov.matches = self._guided(rf, qf, all_matches, ov.homography)
 
@@ -577,6 +525,61 @@ class Pipeline:
             if c["missing"] and len(r_unm_pts):
                 regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh))
         timings["regions"] = (time.perf_counter() - t) * 1e3
+        return Report(status="ok", regions=regions, **fields)
+
+    def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, matches: Matches,
+                          all_matches: Matches | None, ov: Any, fields: dict[str, Any], timings: dict[str, float],
+                          trace: Trace) -> Report:
+        """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
+        from detector.evidence import keypoint_status, photometric, warp_reference
+        from detector.regions import propose, select, suppress, verify
+        from detector.registration import register
+
+        c = self.conf
+        qh, qw = query.shape[:2]
+        t = time.perf_counter()
+        q_dense, r_dense = self.backend.dense(query), self.backend.dense(ref)
+        timings["dense"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        reg = register(rf, qf, all_matches if all_matches is not None else matches, matches, ov.homography,
+                       q_dense, r_dense, float(c["ransac_px"]), int(c["registration"]["k"]),
+                       float(c["registration"]["radius"]), float(c["registration"]["reach"]))
+        timings["register"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        p = c["photometric"]
+        scale = float(p["scale"])
+        mapping = reg.mapping(scale, (qw, qh))
+        hs, ws = mapping.shape[:2]
+        q_small = cv2.resize(query, (ws, hs), interpolation=cv2.INTER_AREA)
+        warped, inside = warp_reference(ref, mapping, scale)
+        if c["registration"]["flow_px"] > 0:
+            from detector.registration import refine_with_flow
+
+            mapping, _ = refine_with_flow(q_small, warped, mapping, float(c["registration"]["flow_px"]) * scale,
+                                          float(c["registration"]["flow_fb"]) * scale)
+            warped, inside = warp_reference(ref, mapping, scale)
+        inside &= cv2.resize(ov.mask.astype(np.uint8), (ws, hs), interpolation=cv2.INTER_NEAREST) > 0
+        change, valid = photometric(q_small, warped, inside, p)
+        trace.change = cv2.resize(change, (qw, qh), interpolation=cv2.INTER_LINEAR)
+        timings["photometric"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        q_kp, q_m, r_kp, r_m = keypoint_status(rf, qf, reg.static, ov.homography)
+        trace.query_matched, trace.ref_kp_in_query, trace.ref_matched = q_m, r_kp, r_m
+        fields["n_inliers"] = len(reg.static)
+        rc = c["regions"]
+        props = propose(change, valid, rc, scale)
+        ev = None if reg.cell_evidence is None else np.where(reg.cell_valid, reg.cell_evidence, 0.0)
+        grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
+        cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
+        props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale)
+        kept = suppress(select(props), float(rc["nms_overlap"]))
+        regions = [Region(k.kind, self._scaled_box(k.mask, scale, scale, query.shape), float(np.clip(k.change, 0, 1)),
+                          _polygon(k.mask, scale), None, k.n_matched, k.n_unmatched) for k in kept]
+        trace.selected = [cv2.resize(k.mask.astype(np.uint8), (qw, qh), interpolation=cv2.INTER_NEAREST) > 0
+                          for k in kept]
+        timings["regions"] = (time.perf_counter() - t) * 1e3
+        log.debug("%d proposals, %d kept; rejected: %s", len(props), len(kept),
+                  "; ".join(f"{pp.box} {pp.why}" for pp in props if pp.why)[:2000])
         return Report(status="ok", regions=regions, **fields)
 
     def _guided(self, rf: Features, qf: Features, all_matches: Matches, hmat: np.ndarray) -> Matches:

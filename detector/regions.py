@@ -1,0 +1,207 @@
+"""Object-level regions: propose generously on the change map, keep what every cue agrees is a change.
+
+Why not threshold-and-connect: on real revisits the change map of several objects side by side and of the
+background between them joins into one frame-sized component, and cutting it by area loses the objects
+(on the real dev set only 31–40 % of the objects had a thresholded component at IoU ≥ 0.3, though 97 % were
+touched by one). So:
+
+1. **Proposals** (``propose``), at two levels: the connected components of the change map above ``low``
+   (holes filled: a flat object changes along its outline), and, inside them, the watershed of the smoothed change map from its h-maxima (peaks at least
+   ``prominence`` above their surroundings), inside the pixels above ``low``. Each basin is one peak's
+   region, so neighbouring objects separate at the saddle between them; 70–85 % of the objects had a
+   proposal at IoU ≥ 0.3, at 20–40 proposals per frame.
+2. **Verification** (``verify``): a proposal is a change only when
+   - the paper's rule holds at region level on the side that holds the foreign thing: its unmatched
+     keypoints number at least ``min_unmatched`` and outnumber its matched ones by ``margin`` ("matched" =
+     a static match at any depth, ``detector.registration``). Added: the query's keypoints in the box;
+     missing: the reference's keypoints mapped into the box. The side with more unmatched points is the
+     kind, so an added object is never reported as missing (the first default decided it from colour
+     histograms and confused them);
+   - the mean photometric change inside is at least ``min_change``;
+   - the content has no counterpart nearby in the other image: the best normalised cross-correlation of
+     the box's patch within ±``search`` px of the other (registered) image, taken both ways, stays below
+     ``max_ncc`` (a patch that only moved — parallax the registration missed, a repeated texture — finds
+     itself; flat against flat counts as the same);
+   - where the backend has a dense descriptor map, its evidence peaks at ≥ ``min_descriptor`` in the box.
+   Measured on the dev set + TUM pairs, each cue alone separates true from false proposals with AUC
+   0.65–0.90 (unmatched share 0.89, keypoint count 0.90, mean change 0.80, descriptor 0.76, NCC 0.65);
+   requiring all of them is what brought the false regions down (``benchmarks/real_benchmark.py``).
+3. **One region per object** (``select``, ``suppress``): a component that passed stands for one object unless
+   two or more of its basins passed on their own (several objects side by side); of the remaining proposals that overlap by more than ``nms_overlap`` of the
+   smaller box, the most changed one stays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+DEFAULT_CONF: dict[str, Any] = {
+    "low": 0.4,  # change above this can belong to a region (watershed mask)
+    "prominence": 0.1,  # a peak must rise this much above its surroundings to seed a region (h-maxima)
+    "sigma": 1.0,  # Gaussian smoothing of the change map before the watershed, working-scale px
+    "min_area": 160,  # smallest proposal, full-resolution px
+    "max_frac": 0.25,  # proposals larger than this share of the frame are a failed registration, not objects
+    "min_unmatched": 12,  # unmatched keypoints a region needs on its side (the paper's rule, region level)
+    "margin": 3,  # … and by how many they must outnumber the matched ones (the paper: 1 per instance)
+    "min_change": 0.7,  # mean photometric change inside
+    "max_ncc": 0.6,  # best NCC of the box's content within ±search px of the other image, both ways
+    "search": 32,  # px (full resolution) searched for the content's counterpart
+    "min_descriptor": 0.6,  # peak dense-descriptor evidence in the box (when the backend has a dense map)
+    "nms_overlap": 0.3,  # share of the smaller box two regions may overlap before one is dropped
+}
+
+
+@dataclass
+class Proposal:
+    """A candidate region at working scale: its mask and box, and the cues measured on it."""
+
+    mask: np.ndarray  # bool, working scale, full frame
+    box: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), working scale
+    change: float  # mean change inside
+    kind: str = "cluster"  # cluster (added) | missing
+    n_unmatched: int = 0
+    n_matched: int = 0
+    ncc: float = 1.0
+    descriptor: float | None = None
+    why: str = ""  # the first test it failed ("" = kept)
+    level: str = "basin"  # basin (one peak's watershed region) | component (a connected component, holes filled)
+    parent: int = -1  # for a basin: index of the component that holds it
+
+
+def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: float) -> list[Proposal]:
+    """Watershed basins of the smoothed change map grown from its h-maxima (see the module docstring)."""
+    from scipy import ndimage as ndi
+    from skimage.morphology import h_maxima
+    from skimage.segmentation import watershed
+
+    f = np.where(valid, change, 0).astype(np.float32)
+    if c["sigma"] > 0:
+        f = cv2.GaussianBlur(f, (0, 0), float(c["sigma"]))
+    peaks = h_maxima((np.clip(f, 0, 1) * 255).astype(np.uint8), max(1, int(round(c["prominence"] * 255))))
+    markers, n = ndi.label(peaks.astype(bool) & (f > c["low"]))
+    if n == 0:
+        return []
+    above = f > c["low"]
+    basins = watershed(-f, markers, mask=above)
+    comps, _ = ndi.label(ndi.binary_fill_holes(above))  # a flat object changes along its outline only
+    min_area = c["min_area"] * scale * scale
+    out: list[Proposal] = []
+    index: dict[int, int] = {}
+    for level, labels in (("component", comps), ("basin", basins)):
+        for i, sl in enumerate(ndi.find_objects(labels), 1):
+            if sl is None:
+                continue
+            sub = labels[sl] == i
+            area = int(sub.sum())
+            if area < min_area or area > c["max_frac"] * f.size:
+                continue
+            ys, xs = np.nonzero(sub)
+            y0, x0 = sl[0].start, sl[1].start
+            box = (int(x0 + xs.min()), int(y0 + ys.min()), int(x0 + xs.max() + 1), int(y0 + ys.max() + 1))
+            mask = np.zeros(f.shape, bool)
+            mask[sl] = sub
+            parent = -1
+            if level == "basin":
+                parent = index.get(int(comps[y0 + ys[0], x0 + xs[0]]), -1)
+                if parent >= 0 and out[parent].box == box:
+                    continue  # the component is this one basin
+            else:
+                index[i] = len(out)
+            out.append(Proposal(mask, box, float(change[mask].mean()), level=level, parent=parent))
+    return out
+
+
+def _in_box(pts: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
+    x, y = pts[:, 0], pts[:, 1]
+    return (x >= box[0]) & (x < box[2]) & (y >= box[1]) & (y < box[3])
+
+
+def best_ncc(a: np.ndarray, b: np.ndarray, box: tuple[int, int, int, int], search: int, flat: float = 3.0) -> float:
+    """Best normalised cross-correlation of ``a``'s patch ``box`` within ±``search`` px of ``b`` (grey float32).
+    Flat against flat (both patches' std below ``flat`` grey levels) counts as the same (1.0)."""
+    x0, y0, x1, y1 = box
+    h, w = b.shape
+    patch = a[y0:y1, x0:x1]
+    if patch.std() < flat and b[y0:y1, x0:x1].std() < flat:
+        return 1.0
+    area = b[max(0, y0 - search):min(h, y1 + search), max(0, x0 - search):min(w, x1 + search)]
+    if area.shape[0] < patch.shape[0] or area.shape[1] < patch.shape[1] or patch.size < 4:
+        return 1.0
+    return float(cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED).max())
+
+
+def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.ndarray, r_grey: np.ndarray,
+           q_kp: np.ndarray, q_matched: np.ndarray, r_kp: np.ndarray, r_matched: np.ndarray,
+           cell_evidence: np.ndarray | None, cell_scale: tuple[float, float]) -> list[Proposal]:
+    """Measure every cue on each proposal and set ``why`` to the tests it fails (see the docstring)."""
+    search = max(1, int(round(c["search"] * scale)))
+    for p in props:
+        full = tuple(v / scale for v in p.box)
+        iq, ir = _in_box(q_kp, full), _in_box(r_kp, full)
+        uq, mq = int((iq & ~q_matched).sum()), int((iq & q_matched).sum())
+        ur, mr = int((ir & ~r_matched).sum()), int((ir & r_matched).sum())
+        if uq >= ur:
+            p.kind, p.n_unmatched, p.n_matched = "cluster", uq, mq
+        else:
+            p.kind, p.n_unmatched, p.n_matched = "missing", ur, mr
+        fails = []
+        if p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]:
+            fails.append(f"keypoints: {p.n_unmatched} unmatched, {p.n_matched} matched")
+        if p.change < c["min_change"]:
+            fails.append(f"mean change {p.change:.2f}")
+        p.ncc = min(best_ncc(q_grey, r_grey, p.box, search), best_ncc(r_grey, q_grey, p.box, search))
+        if p.ncc > c["max_ncc"]:
+            fails.append(f"found nearby in the other image (NCC {p.ncc:.2f})")
+        if cell_evidence is not None:
+            sx, sy = cell_scale  # full px → cells
+            x0, y0, x1, y1 = full
+            cells = cell_evidence[int(y0 * sy):max(int(y0 * sy) + 1, int(np.ceil(y1 * sy))),
+                                  int(x0 * sx):max(int(x0 * sx) + 1, int(np.ceil(x1 * sx)))]
+            p.descriptor = float(cells.max()) if cells.size else 0.0
+            if p.descriptor < c["min_descriptor"]:
+                fails.append(f"descriptor evidence {p.descriptor:.2f}")
+        p.why = "; ".join(fails)
+    return props
+
+
+def select(props: list[Proposal]) -> list[Proposal]:
+    """One region per object across the two proposal levels: a component that passed stands for itself unless
+    two or more of its basins passed too (then those are separate objects); a component that failed leaves
+    its passing basins."""
+    kids: dict[int, list[Proposal]] = {}
+    for p in props:
+        if p.level == "basin" and not p.why and p.parent >= 0:
+            kids.setdefault(p.parent, []).append(p)
+    out = []
+    for i, p in enumerate(props):
+        if p.level == "component":
+            k = kids.get(i, [])
+            if not p.why and len(k) <= 1:
+                out.append(p)
+            else:
+                out += k
+        elif p.parent < 0 and not p.why:
+            out.append(p)
+    return out
+
+
+def suppress(props: list[Proposal], overlap: float) -> list[Proposal]:
+    """Kept proposals, most changed first; one that overlaps a kept one by > ``overlap`` of the smaller box goes."""
+    keep: list[Proposal] = []
+    for p in sorted((p for p in props if not p.why), key=lambda p: -p.change):
+        a = p.box
+        dup = False
+        for k in keep:
+            b = k.box
+            inter = max(0, min(a[2], b[2]) - max(a[0], b[0])) * max(0, min(a[3], b[3]) - max(a[1], b[1]))
+            small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+            if inter > overlap * small:
+                dup = True
+                break
+        if not dup:
+            keep.append(p)
+    return keep

@@ -1,0 +1,218 @@
+"""Registration that tolerates parallax: a global homography, then a local correction per 8-px cell.
+
+Why: one homography registers one plane. On a real robot revisit the table, the floor and the sofa lie at
+different depths, so everything off the dominant plane is misregistered and lights up along its depth edges
+(the first default preset: 4 false regions per frame on real revisits, 5 per pair on the TUM office frames).
+
+How (``register``):
+1. **Global model.** A MAGSAC homography H fitted to the matches above Δ (the self-calibrated threshold
+   still decides which matches are reliable enough to fit geometry).
+2. **Static matches at any depth.** Every mutual candidate (any confidence) that is consistent with the
+   epipolar geometry of the pair (a MAGSAC fundamental matrix fitted to the matches above Δ) or with H.
+   A point on a nearer or farther surface does not follow H but does follow F, so it is *matched*, not
+   evidence of change. The paper's "unmatched keypoints" are what is left: points with no static match.
+3. **Local correction.** For every cell of the query's 1/8-resolution grid, the hypotheses for its
+   counterpart in the reference are H⁻¹ of the cell and H⁻¹ corrected by the residual (ref − H⁻¹(query))
+   of each of the ``k`` nearest static matches (within ``radius`` px). The hypothesis whose reference
+   descriptor (the backend's dense map, e.g. XFeat's) agrees best with the query cell is kept, and the
+   offsets are median-filtered over 3×3 cells. A surface at another depth takes the residual of the matches
+   on it; a **new object cannot be explained away**: it has no matches of its own, every hypothesis its
+   cells get comes from the background around it, and the background is not what the query shows there.
+
+Measured on the real dev set + TUM pairs (``benchmarks/real_benchmark.py``; research notes in
+BENCHMARKS.md): cell-level separability of object vs background descriptor evidence, AUC 0.914 with H
+alone (±1 cell search) → 0.945 with the match hypotheses; background cells above the 3 %-FPR threshold on
+the TUM parallax pairs 3.0 % → 1.8 %. Dense optical flow (OpenCV DIS, forward–backward checked) was also
+tried: on low-texture walls and floors it produced unconstrained displacements (> 30 px) and on large view
+changes it warped the reference wrongly, so it is not used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from detector.features import Features, Matches
+
+CELL = 8  # px per cell of the dense descriptor grid
+
+
+@dataclass
+class DenseMap:
+    """A backend's dense descriptor map: ``feats`` float32 [C x h x w], L2-normalised per cell, for an image
+    of ``size`` (w, h) px (cell (j, i) covers px [8i, 8i+8) × [8j, 8j+8) of that image)."""
+
+    feats: np.ndarray
+    size: tuple[int, int]
+
+
+@dataclass
+class Registration:
+    """Query ↔ reference geometry, query pixels unless said otherwise."""
+
+    homography: np.ndarray  # 3×3 reference → query
+    fundamental: np.ndarray | None  # 3×3 (x_q^T F x_r = 0), None when it could not be fitted
+    static: Matches  # mutual candidates consistent with F or H: the scene that is still there
+    cell_offsets: np.ndarray  # [h x w x 2] correction (reference px) added to H⁻¹(cell centre)
+    cell_evidence: np.ndarray | None  # [h x w] 1 − best descriptor cosine per query cell (None: no dense map)
+    cell_valid: np.ndarray  # [h x w] bool: the cell's H⁻¹ lies inside the reference
+    grid_size: tuple[int, int]  # (w, h) px of the image the cell grid was laid on (query)
+
+    def mapping(self, scale: float, query_size: tuple[int, int]) -> np.ndarray:
+        """float32 [H' x W' x 2]: for each pixel of the query at ``scale``, its counterpart in the reference
+        at ``scale`` (for ``cv2.remap``): H⁻¹ plus the cells' offsets, interpolated bilinearly."""
+        qw, qh = query_size
+        ws, hs = max(8, round(qw * scale)), max(8, round(qh * scale))
+        off = cv2.resize(self.cell_offsets.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
+        ys, xs = np.mgrid[0:hs, 0:ws].astype(np.float64)
+        full = np.stack([(xs + 0.5) * qw / ws - 0.5, (ys + 0.5) * qh / hs - 0.5], -1)
+        ref = cv2.perspectiveTransform(full.reshape(-1, 1, 2), np.linalg.inv(self.homography)).reshape(hs, ws, 2)
+        ref += off
+        return ((ref + 0.5) * np.array([ws / qw, hs / qh]) - 0.5).astype(np.float32)
+
+
+def cell_centres(size: tuple[int, int]) -> np.ndarray:
+    """float64 [h x w x 2] pixel centres of the cells of an image of ``size`` (w, h)."""
+    w, h = size
+    ys, xs = np.mgrid[0 : h // CELL, 0 : w // CELL].astype(np.float64)
+    return np.stack([xs * CELL + (CELL - 1) / 2, ys * CELL + (CELL - 1) / 2], -1)
+
+
+def sample_dense(dense: DenseMap, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of ``dense`` at pixel points ``pts`` [..., 2] → (unit descriptors [C, ...], inside)."""
+    import torch
+    import torch.nn.functional as F
+
+    w, h = dense.size
+    gx = (pts[..., 0] + 0.5) / w * 2 - 1
+    gy = (pts[..., 1] + 0.5) / h * 2 - 1
+    shape = gx.shape
+    grid = np.stack([gx.reshape(1, -1), gy.reshape(1, -1)], -1)[None].astype(np.float32)
+    with torch.inference_mode():
+        out = F.grid_sample(torch.from_numpy(dense.feats)[None], torch.from_numpy(grid), align_corners=False,
+                            mode="bilinear")[0, :, 0]
+        out = F.normalize(out, dim=0)
+    inside = (np.abs(gx) < 1) & (np.abs(gy) < 1)
+    return out.numpy().reshape((dense.feats.shape[0], *shape)), inside
+
+
+def static_matches(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hmat: np.ndarray,
+                   px: float) -> tuple[Matches, np.ndarray | None]:
+    """Mutual candidates consistent with the pair's epipolar geometry (F from ``fit``) or with H."""
+    if len(all_matches) == 0:
+        return all_matches, None
+    r = rf.keypoints[all_matches.ref].astype(np.float64)
+    q = qf.keypoints[all_matches.query].astype(np.float64)
+    proj = cv2.perspectiveTransform(r.reshape(-1, 1, 2), hmat).reshape(-1, 2)
+    ok = np.linalg.norm(proj - q, axis=1) < px
+    fmat = None
+    if len(fit) >= 8:
+        fr = rf.keypoints[fit.ref].astype(np.float64)
+        fq = qf.keypoints[fit.query].astype(np.float64)
+        try:
+            fm, inl = cv2.findFundamentalMat(fr, fq, cv2.USAC_MAGSAC, px, 0.999, 2000)
+        except cv2.error:
+            fm = None
+        if fm is not None and fm.shape == (3, 3) and np.all(np.isfinite(fm)):
+            fmat = fm
+            lines = (fm @ np.c_[r, np.ones(len(r))].T).T  # epipolar lines in the query
+            d = np.abs((lines * np.c_[q, np.ones(len(q))]).sum(1)) / np.maximum(np.hypot(lines[:, 0], lines[:, 1]),
+                                                                             1e-12)
+            ok |= d < px
+    return all_matches.subset(ok), fmat
+
+
+def epipolar_samples(fmat: np.ndarray, pts_q: np.ndarray, base_r: np.ndarray, reach: float, step: float
+                     ) -> np.ndarray:
+    """[N x S x 2] reference points along each query point's epipolar line (Fᵀ x_q), within ±``reach`` px of
+    the foot of the perpendicular from its homography position ``base_r``: where a point at another depth
+    than H's plane must be."""
+    lines = (fmat.T @ np.c_[pts_q, np.ones(len(pts_q))].T).T  # a x + b y + c = 0 in the reference
+    n = np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)
+    a, b, c = lines[:, 0] / n, lines[:, 1] / n, lines[:, 2] / n
+    d = a * base_r[:, 0] + b * base_r[:, 1] + c  # signed distance of the H position from the line
+    foot = base_r - d[:, None] * np.stack([a, b], 1)
+    direction = np.stack([b, -a], 1)
+    t = np.arange(-reach, reach + 1e-9, step)
+    return foot[:, None, :] + t[None, :, None] * direction[:, None, :]
+
+
+def register(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hmat: np.ndarray,
+             q_dense: DenseMap | None, r_dense: DenseMap | None, px: float = 3.0, k: int = 8,
+             radius: float = 96.0, reach: float = 0.0, min_off_plane: int = 8) -> Registration:
+    """H + static matches + per-cell corrections (see the module docstring)."""
+    static, fmat = static_matches(rf, qf, all_matches, fit, hmat, px)
+    if len(static) < 8:
+        fmat = None
+    qw, qh = qf.image_size
+    grid = q_dense.size if q_dense is not None else (qw // CELL * CELL, qh // CELL * CELL)
+    cc = cell_centres(grid)
+    gh, gw = cc.shape[:2]
+    sx, sy = grid[0] / qw, grid[1] / qh  # query px → grid px
+    h_inv = np.linalg.inv(hmat)
+    flat = cc.reshape(-1, 2) / np.array([sx, sy])  # cell centres in query px
+    base = cv2.perspectiveTransform(flat.reshape(-1, 1, 2), h_inv).reshape(-1, 2)
+    rw, rh = rf.image_size
+    valid = ((base[:, 0] >= 0) & (base[:, 0] < rw) & (base[:, 1] >= 0) & (base[:, 1] < rh)).reshape(gh, gw)
+    offsets = np.zeros((gh, gw, 2), np.float32)
+    if q_dense is None or r_dense is None:
+        return Registration(hmat, fmat, static, offsets, None, valid, grid)
+    hyps = [base]
+    if len(static) and k > 0:
+        from scipy.spatial import cKDTree
+
+        qk = qf.keypoints[static.query].astype(np.float64)
+        rk = rf.keypoints[static.ref].astype(np.float64)
+        res = rk - cv2.perspectiveTransform(qk.reshape(-1, 1, 2), h_inv).reshape(-1, 2)
+        kk = min(k, len(qk))
+        dist, idx = cKDTree(qk).query(flat, k=kk)
+        dist, idx = dist.reshape(len(flat), kk), idx.reshape(len(flat), kk)
+        for j in range(kk):
+            o = res[idx[:, j]].copy()
+            o[dist[:, j] > radius] = 0.0
+            hyps.append(base + o)
+    cand = np.stack(hyps, 1)  # [N, K+1, 2] reference px
+    if reach > 0 and fmat is not None:
+        # epipolar hypotheses only when F is determined by points off H's plane (a planar scene leaves F free)
+        r = rf.keypoints[static.ref].astype(np.float64)
+        q = qf.keypoints[static.query].astype(np.float64)
+        off_plane = np.linalg.norm(cv2.perspectiveTransform(r.reshape(-1, 1, 2), hmat).reshape(-1, 2) - q, axis=1) > px
+        if int(off_plane.sum()) >= min_off_plane:
+            cand = np.concatenate([cand, epipolar_samples(fmat, flat, base, reach, CELL / 2)], 1)
+    rs = np.array([r_dense.size[0] / rw, r_dense.size[1] / rh])
+    desc, inside = sample_dense(r_dense, cand * rs)  # [C, N, K+1]
+    sim = np.einsum("cn,cnk->nk", q_dense.feats.reshape(q_dense.feats.shape[0], -1), desc)
+    sim[~inside] = -1.0
+    best = sim.argmax(1)
+    chosen = cand[np.arange(len(flat)), best] - base
+    offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(chosen[:, i].reshape(gh, gw).astype(np.float32)), 3)
+                        for i in range(2)], -1)
+    evidence = (1.0 - sim.max(1)).reshape(gh, gw).astype(np.float32)
+    return Registration(hmat, fmat, static, offsets, evidence, valid, grid)
+
+
+def refine_with_flow(query_small: np.ndarray, warped: np.ndarray, mapping: np.ndarray, max_px: float,
+                     fb_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Residual alignment of the registered pair by dense optical flow (OpenCV DIS), where it is trustworthy.
+
+    Flow from the query to the warped reference, and back, on contrast-normalised grey (CLAHE: exposure
+    changes do not move edges). A pixel takes the flow's correction only where the forward–backward error is
+    below ``fb_px`` and the correction below ``max_px`` (working px): surfaces the match hypotheses missed
+    (low-texture furniture with no matches of its own) snap into place, while an object with no counterpart
+    in the reference (occlusion: flow there is inconsistent) keeps the registration's mapping. Returns the
+    refined mapping and the mask of pixels that took the flow."""
+    clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
+    a = clahe.apply(cv2.cvtColor(query_small, cv2.COLOR_BGR2GRAY))
+    b = clahe.apply(cv2.cvtColor(warped, cv2.COLOR_BGR2GRAY))
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    fwd = dis.calc(a, b, None)
+    bwd = dis.calc(b, a, None)
+    h, w = a.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    mx, my = xs + fwd[..., 0], ys + fwd[..., 1]
+    back = cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3))
+    ok = (np.linalg.norm(fwd + back, axis=2) < fb_px) & (np.linalg.norm(fwd, axis=2) < max_px)
+    moved = cv2.remap(mapping, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.where(ok[..., None], moved, mapping).astype(np.float32), ok
