@@ -1,7 +1,8 @@
 """Robot agent: publish a robot's camera frames and base poses on the Zenoh bus, from any source.
 
 ``fleetwatch agent --robot r1 --source sim:office:seed=1:kind=query`` (or ``folder:RUN``, ``camera:0``,
-``mcap:FILE``). Frames go to ``keys.image``, poses to ``keys.pose``, each put with
+``mcap:FILE``, ``rosbag:BAG`` with ``--image-topic`` ... as in ``agents/rosbag.py``). Frames go to
+``keys.image``, poses to ``keys.pose``, each put with
 ``messages.attachment(seq, robot_id)``; the agent holds the liveliness token ``keys.robot_alive`` while
 it runs, so detectors and the monitor see robots come and go.
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import threading
 import time
@@ -227,7 +229,7 @@ def _publish(src: Source, robot: RobotConf, aconf: dict[str, Any], pose_pub: Any
             delay = mono0 + t / scale - time.monotonic()
             if delay > 0 and stop.wait(delay):
                 return
-            if delay < -1.0 and not lagging:  # the source (e.g. a slow renderer) cannot keep up
+            if delay < -1.0 and not lagging and math.isfinite(scale):  # the source (a renderer) cannot keep up
                 log.warning("agent %s: source %s is %.1f s behind real time x%g; stamps keep the source's "
                             "timing", robot_id, src.spec, -delay, scale)
             lagging = delay < -1.0
@@ -277,7 +279,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", required=True, help="robot id (as in fleet.toml)")
     parser.add_argument("--source", required=True,
                         help="sim:SITE[:seed=N][:kind=reference|query] | folder:RUN_DIR | camera:INDEX|URL"
-                             "[:poses=TUM] | mcap:FILE")
+                             "[:poses=TUM] | mcap:FILE | rosbag:BAG")
     parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
     parser.add_argument("--rate-scale", type=float, default=None, help="play the source X times real time")
     parser.add_argument("--loop", action="store_true", help="restart the source at its end")
@@ -290,12 +292,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     parser.add_argument("--wait-subscribers", type=float, default=None, metavar="S",
                         help="wait up to S seconds for a subscriber before publishing")
+    from agents.rosbag import add_arguments
+
+    add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    from agents.rosbag import args_options, with_options
     from fleet import config, procs
 
     conf = config.load(args.config)
+    source, bag_options = args.source, args_options(args)
+    if bag_options and not source.startswith("rosbag:"):
+        print(f"fleetwatch agent: --{next(iter(bag_options)).replace('_', '-')} applies to rosbag: sources, "
+              f"not {source!r}", file=sys.stderr)
+        return 2
     user = {k: v for k, v in {
         "rate_scale": args.rate_scale, "encoding": args.encoding, "jpeg_quality": args.jpeg_quality,
         "frame_congestion": args.frame_congestion, "wait_subscribers_s": args.wait_subscribers,
@@ -303,8 +314,8 @@ def run(args: argparse.Namespace) -> int:
     }.items() if v is not None}
     try:
         with procs.stop_on_signals() as stop:
-            main(conf, args.robot, args.source, agent_conf=user, connect=args.connect, duration=args.duration,
-                 stop_event=stop)
+            main(conf, args.robot, with_options(source, bag_options), agent_conf=user, connect=args.connect,
+                 duration=args.duration, stop_event=stop)
     except SourceError as e:
         print(f"fleetwatch agent: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,8 @@ Source strings (``kind:argument[:key=value]...``)::
     folder:RUN_DIR[:camera=NAME]                             a run directory (docs/dataset.md)
     camera:INDEX|URL|VIDEO[:poses=TUM_FILE][:camera=NAME]    a camera or video file (cv2.VideoCapture)
     mcap:FILE.mcap[:robot=ID]                                a fleetwatch recording
+    rosbag:BAG[:image_topic=T][:pose_topic=T][:camera_info_topic=T][:base_frame=F][:map_frame=F][:camera=NAME]
+                                                             a ROS 1 or ROS 2 bag (``agents.rosbag``)
 
 Every source yields ``PoseEvent`` and ``ImageEvent`` in stamp order, stamps in the *source's* clock
 (seconds); the agent maps them onto the wall clock and paces publishing. Why one stream rather than two
@@ -32,7 +34,7 @@ from fleet.geometry import CameraModel, Pose, StampedPose
 
 log = logging.getLogger(__name__)
 
-KINDS = ("sim", "folder", "camera", "mcap")
+KINDS = ("sim", "folder", "camera", "mcap", "rosbag")
 
 
 class SourceError(ValueError):
@@ -89,6 +91,7 @@ _OPTIONS: dict[str, tuple[str, ...]] = {
     "folder": ("camera",),
     "camera": ("poses", "camera"),
     "mcap": ("robot",),
+    "rosbag": ("image_topic", "pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera"),
 }
 
 
@@ -98,7 +101,7 @@ def parse_source(spec: str) -> SourceSpec:
     if not sep or kind not in KINDS or not rest:
         raise SourceError(
             f"source {spec!r}: expected KIND:ARG with KIND one of {', '.join(KINDS)} "
-            "(e.g. sim:office:seed=1, folder:runs/ref, camera:0, mcap:run.mcap)"
+            "(e.g. sim:office:seed=1, folder:runs/ref, camera:0, mcap:run.mcap, rosbag:bag_dir)"
         )
     chunks = rest.split(":")
     options: dict[str, str] = {}
@@ -392,15 +395,20 @@ class SimSource(Source):
 
 
 def open_source(spec: str, cameras: dict[str, tuple[CameraModel, Pose, float]] | None = None,
-                pose_rate_hz: float = 20.0) -> Source:
+                pose_rate_hz: float = 20.0, progress: bool = False) -> Source:
     """Open a source string. ``cameras`` (name → intrinsics, extrinsics, rate) is the robot's config,
-    used by the simulator to render what the real robot's cameras would see."""
+    used by the simulator to render what the real robot's cameras would see. ``progress``: a file source
+    that supports it (a bag) shows a progress bar on stderr."""
     s = parse_source(spec)
     o = s.options
     if s.kind == "folder":
         return FolderSource(spec, s.arg, camera=o.get("camera"))
     if s.kind == "mcap":
         return McapSource(spec, s.arg, robot=o.get("robot"))
+    if s.kind == "rosbag":
+        from agents.rosbag import RosbagSource, source_kwargs
+
+        return RosbagSource(spec, s.arg, cameras=cameras, progress=progress, **source_kwargs(o))
     if s.kind == "camera":
         if "poses" in o and not Path(o["poses"]).is_file():
             raise SourceError(f"source {spec!r}: pose file {o['poses']} does not exist")

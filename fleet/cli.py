@@ -22,7 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "agent": ("agents.agent", "run a robot agent that publishes frames and poses"),
     "store": ("store.cli", "record clean runs, serve references"),
     "detect-service": ("detector.service", "run the detector service on the bus"),
-    "replay": ("store.replay", "publish an MCAP recording into the bus"),
+    "replay": ("store.replay", "publish an MCAP recording or a ROS bag into the bus"),
+    "bag": ("agents.rosbag_cli", "inspect a ROS 1 / ROS 2 bag: topics, and what fleetwatch reads from it"),
     "up": ("fleet.up", "run the whole local fleet demo on this machine"),
     "monitor": ("monitor.server", "serve the anomaly monitor web page"),
 }

@@ -2,6 +2,7 @@
 
     fleetwatch store record --robot r1 --out runs/r1_clean.mcap [--duration S]
     fleetwatch store export --site office --seed 1 --robot r1 --out runs/r1_clean.mcap [--kind reference]
+    fleetwatch store import BAG --robot r1 --out runs/r1_clean.mcap   (a ROS bag, ``store/rosbag_run.py``)
     fleetwatch store serve  (the reference store service, ``store/serve.py``)
 """
 
@@ -88,6 +89,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("export", help="write a simulated run straight to MCAP (no bus)")
     _configure_export(p)
     p.set_defaults(_store_run=_run_export)
+    from store import rosbag_run
+
+    p = sub.add_parser("import", help="convert a ROS 1 / ROS 2 bag into a clean run (MCAP) for the store")
+    rosbag_run.configure_import(p)
+    p.set_defaults(_store_run=rosbag_run.run_import)
     try:
         serve = importlib.import_module("store.serve")
     except ModuleNotFoundError as e:
@@ -102,6 +108,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     fn = getattr(args, "_store_run", None)
     if fn is None:
-        print("fleetwatch store: choose an action: record, export, serve", file=sys.stderr)
+        print("fleetwatch store: choose an action: record, export, import, serve", file=sys.stderr)
         return 2
     return int(fn(args) or 0)

@@ -1,9 +1,10 @@
 """Publish an MCAP recording into the bus, with its original timing or as fast as possible.
 
-``fleetwatch replay FILE.mcap [--rate R|max] [--loop] [--as ROBOT]``. Frames, poses and reports go to the
-keys they were recorded from, as the exact bytes recorded (byte-identical to what the robot sent), with
-congestion control BLOCK and reliable delivery, so nothing is dropped: a replay is a test input and must
-be complete. ``--as`` rewrites the robot id in keys and messages (play yesterday's run as a new robot).
+``fleetwatch replay FILE.mcap [--rate R|max] [--loop] [--as ROBOT]`` (a ROS bag: ``store/rosbag_run.py``).
+Frames, poses and reports go to the keys they were recorded from, as the exact bytes recorded
+(byte-identical to what the robot sent), with congestion control BLOCK and reliable delivery, so nothing
+is dropped: a replay is a test input and must be complete. ``--as`` rewrites the robot id in keys and
+messages (play yesterday's run as a new robot).
 A looped replay re-stamps each further pass past the previous one, so stamps keep increasing.
 """
 
@@ -140,21 +141,30 @@ def _rate(text: str) -> float | None:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", help="MCAP recording (fleetwatch store record / store export)")
+    parser.add_argument("file", help="MCAP recording (fleetwatch store record / store export), or a ROS 1 / ROS 2 bag")
     parser.add_argument("--rate", type=_rate, default=1.0, help="speed factor, or 'max' (default 1)")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
-    parser.add_argument("--as", dest="as_robot", default=None, metavar="ROBOT", help="publish as this robot id")
+    parser.add_argument("--as", dest="as_robot", default=None, metavar="ROBOT",
+                        help="publish as this robot id (a bag: default the only robot of fleet.toml)")
     parser.add_argument("--robot", action="append", default=None, help="only this robot of the file (repeatable)")
     parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
     parser.add_argument("--connect", action="append", default=None, metavar="EP", help="router endpoint")
     parser.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
                         help="wait up to S seconds for subscribers before publishing")
+    from agents.rosbag import add_arguments
+
+    add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from agents.agent import session_config
+    from agents.rosbag import is_bag
     from fleet import bus, config, procs
 
+    if is_bag(args.file):  # a ROS bag: published through the agent's loop (store/rosbag_run.py)
+        from store.rosbag_run import run_replay
+
+        return run_replay(args)
     conf = config.load(args.config)
     if not Path(args.file).is_file():
         print(f"fleetwatch replay: {args.file}: recording does not exist", file=sys.stderr)

@@ -105,6 +105,11 @@ def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: 
     from store.mcap_io import read_camera_info, read_messages
 
     path = Path(path)
+    from agents.rosbag import is_bag
+
+    if is_bag(path):
+        raise StoreError(f"clean run {path} is a ROS bag: convert it first with "
+                         f"`fleetwatch store import {path} --robot ROBOT --out RUN.mcap` and serve RUN.mcap")
     if not path.is_file():
         raise StoreError(f"clean run {path} does not exist")
     infos = read_camera_info(path)
