@@ -102,7 +102,7 @@ def default_typestore() -> Any:
 
 def open_reader(path: str | Path) -> Any:
     """An open ``rosbags`` ``AnyReader`` on ``path``; ``BagError`` (naming the path) when it cannot be read."""
-    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.highlevel import AnyReader
 
     p = Path(path)
     if not p.exists():
@@ -110,18 +110,9 @@ def open_reader(path: str | Path) -> Any:
     reader = AnyReader([p], default_typestore=default_typestore())
     try:
         reader.open()
-    except (AnyReaderError, FileNotFoundError, *_read_errors()) as e:
-        raise BagError(f"bag {p}: cannot be read ({type(e).__name__}: {e})") from e
-    except Exception as e:  # the storage plugins raise library-specific errors on damaged files
-        raise BagError(f"bag {p}: cannot be read ({type(e).__name__}: {e}); is it truncated?") from e
+    except Exception as e:  # AnyReaderError, and the storage plugins' own errors on damaged files
+        raise BagError(f"bag {p}: cannot be read ({type(e).__name__}: {e}); is it damaged or truncated?") from e
     return reader
-
-
-def _read_errors() -> tuple[type[BaseException], ...]:
-    from rosbags.rosbag1 import ReaderError as R1
-    from rosbags.rosbag2 import ReaderError as R2
-
-    return (R1, R2, OSError, ValueError, EOFError, KeyError, IndexError)
 
 
 def topics(reader: Any) -> list[TopicInfo]:
@@ -390,7 +381,8 @@ class RosbagSource(Source):
         except BagError:
             raise
         except Exception as e:  # a damaged message or storage error while reading the first messages
-            raise BagError(f"bag {self.path}: cannot be read ({type(e).__name__}: {e}); is it truncated?") from e
+            raise BagError(f"bag {self.path}: cannot be read ({type(e).__name__}: {e}); "
+                           "is it damaged or truncated?") from e
         finally:
             reader.close()
         if cameras and self.camera in cameras:  # the robot's fleet.toml says otherwise: the detector uses that
@@ -544,7 +536,8 @@ class RosbagSource(Source):
             except SourceError:
                 raise
             except Exception as e:
-                raise BagError(f"bag {self.path}: reading stopped ({type(e).__name__}: {e}); is it truncated?") from e
+                raise BagError(f"bag {self.path}: reading stopped ({type(e).__name__}: {e}); "
+                               "is it damaged or truncated?") from e
             while heap:
                 yield heapq.heappop(heap)[3]
         finally:

@@ -56,10 +56,13 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nuisances", default=None, help="none | mild | hard (default: per kind)")
     p.add_argument("--robot", required=True, help="robot id whose cameras (fleet.toml) render the run")
     p.add_argument("--kind", choices=("reference", "query"), default="reference")
-    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.add_argument("--out", required=True, help="MCAP file to write (a ROS 2 bag directory with --format ros2-*)")
     p.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
     p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg")
     p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
+    p.add_argument("--format", choices=("mcap", "ros2-mcap", "ros2-sqlite3"), default="mcap",
+                   help="a fleetwatch run file (default), or a ROS 2 bag in mcap or sqlite3 storage "
+                        "(agents/rosbag_write.py: the layout a ROS robot logs)")
 
 
 def _run_export(args: argparse.Namespace) -> int:
@@ -69,6 +72,19 @@ def _run_export(args: argparse.Namespace) -> int:
 
     conf = config.load(args.config)
     robot = conf.robot(args.robot)
+    if args.format != "mcap":
+        from agents.rosbag_write import write_sim_bag
+
+        try:
+            c = write_sim_bag(args.out, args.site, args.seed, robot.cameras, args.kind, run_seed=args.run_seed,
+                              sim_path=args.path, n_frames=args.frames, pose_rate_hz=robot.pose_rate_hz,
+                              nuisances=args.nuisances, storage=args.format.removeprefix("ros2-"),
+                              encoding=args.encoding)
+        except (SourceError, FileExistsError) as e:
+            print(f"fleetwatch store export: {e}", file=sys.stderr)
+            return 2
+        print(f"{args.out}: {c['frames']} frames, {c['poses']} poses (ROS 2 bag, {args.format.removeprefix('ros2-')})")
+        return 0
     try:
         counts = write_sim_run(args.out, args.site, args.seed, args.robot, robot.cameras, args.kind,
                                run_seed=args.run_seed, sim_path=args.path, n_frames=args.frames,
