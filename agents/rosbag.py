@@ -446,7 +446,13 @@ class RosbagSource(Source):
         if self._child_chain is None:
             raise BagError(f"bag {self.path}: poses on {sel.pose.name} are of frame {self.pose_child!r} and there "
                            f"is no static transform from it to the base frame {self.base_frame!r} {seen}")
-        self._child_to_base = self.tf.compose(self._child_chain, None)
+        # per-pose work kept to one matrix product: static chains are composed once, identities skipped
+        self._post = self.tf.compose(self._child_chain, None).matrix()
+        self._pre = None if any((a, b) not in self.tf.static for a, b, _f in self._map_chain) else \
+            self.tf.compose(self._map_chain, None).matrix()
+        eye = np.eye(4)
+        self._identity = self._pre is not None and np.allclose(self._pre, eye, atol=1e-12) and \
+            np.allclose(self._post, eye, atol=1e-12)
         if model is None:
             log.warning("%s: no camera info topic; intrinsics of camera %s come from fleet.toml", self.spec,
                         self.camera)
@@ -468,10 +474,10 @@ class RosbagSource(Source):
     # -- streaming
     def _map_base(self, stamp: float, pose: Pose) -> Pose:
         """Base in the map: map → pose frame (tf at ``stamp``) ∘ pose ∘ pose child → base (static)."""
-        out = pose.compose(self._child_to_base) if self._child_chain else pose
-        if self._map_chain:
-            out = self.tf.compose(self._map_chain, stamp).compose(out)
-        return out
+        if self._identity:
+            return pose
+        pre = self._pre if self._pre is not None else self.tf.compose(self._map_chain, stamp).matrix()
+        return Pose.from_matrix(pre @ pose.matrix() @ self._post)
 
     def _convert(self, msgtype: str, msg: Any) -> Event | None:
         stamp = _stamp(msg.header)
