@@ -169,6 +169,9 @@ def main(conf: FleetConfig, robot_id: str, source: str | Source, *, agent_conf: 
     enc = zenoh.Encoding(bus.MSGPACK)
     with src, bus.open_session(session_config(conf, connect)) as session:
         token = session.liveliness().declare_token(keys.robot_alive(conf.site, robot_id))
+        attach = getattr(src, "attach", None)  # a bus source (ros2:) subscribes on the agent's own session
+        if attach is not None:
+            attach(session, stop)
         pose_pub = session.declare_publisher(
             keys.pose(conf.site, robot_id), encoding=enc, congestion_control=cc[aconf["pose_congestion"]],
             reliability=zenoh.Reliability.RELIABLE)
@@ -279,7 +282,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", required=True, help="robot id (as in fleet.toml)")
     parser.add_argument("--source", required=True,
                         help="sim:SITE[:seed=N][:kind=reference|query] | folder:RUN_DIR | camera:INDEX|URL"
-                             "[:poses=TUM] | mcap:FILE | rosbag:BAG")
+                             "[:poses=TUM] | mcap:FILE | rosbag:BAG | ros2:IMAGE_TOPIC (with --pose-topic)")
     parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
     parser.add_argument("--rate-scale", type=float, default=None, help="play the source X times real time")
     parser.add_argument("--loop", action="store_true", help="restart the source at its end")
@@ -295,6 +298,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from agents.rosbag import add_arguments
 
     add_arguments(parser)
+    parser.add_argument("--ros-domain", dest="domain", default=None,
+                        help="ROS_DOMAIN_ID of a ros2: source (default: $ROS_DOMAIN_ID or 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -303,9 +308,12 @@ def run(args: argparse.Namespace) -> int:
 
     conf = config.load(args.config)
     source, bag_options = args.source, args_options(args)
-    if bag_options and not source.startswith("rosbag:"):
-        print(f"fleetwatch agent: --{next(iter(bag_options)).replace('_', '-')} applies to rosbag: sources, "
-              f"not {source!r}", file=sys.stderr)
+    if bag_options and not source.startswith(("rosbag:", "ros2:")):
+        print(f"fleetwatch agent: --{next(iter(bag_options)).replace('_', '-')} applies to rosbag: and ros2: "
+              f"sources, not {source!r}", file=sys.stderr)
+        return 2
+    if source.startswith("ros2:") and "image_topic" in bag_options:
+        print("fleetwatch agent: a ros2: source names its image topic itself (ros2:/front/image_raw)", file=sys.stderr)
         return 2
     user = {k: v for k, v in {
         "rate_scale": args.rate_scale, "encoding": args.encoding, "jpeg_quality": args.jpeg_quality,

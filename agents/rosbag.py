@@ -140,7 +140,7 @@ def camera_name(topic: str) -> str:
     return name or "camera"
 
 
-def _namespace(topic: str) -> str:
+def camera_namespace(topic: str) -> str:
     parts = [p for p in topic.strip("/").split("/") if p]
     while parts and parts[-1] in _CAMERA_LEAVES:
         parts.pop()
@@ -215,7 +215,7 @@ def select_topics(reader: Any, path: str | Path, image_topic: str | None = None,
     elif len(infos_ci) <= 1:
         ci = infos_ci[0] if infos_ci else None
     else:  # image_transport's convention: <namespace>/camera_info beside <namespace>/image_raw
-        sibling = [t for t in infos_ci if t.name == _namespace(image.name).rstrip("/") + "/camera_info"]
+        sibling = [t for t in infos_ci if t.name == camera_namespace(image.name).rstrip("/") + "/camera_info"]
         if len(sibling) != 1:
             raise BagError(f"bag {path}: {len(infos_ci)} camera info topics and none is beside {image.name}; "
                            f"choose one with --camera-info-topic:\n{format_topics(infos_ci)}")
@@ -230,11 +230,11 @@ def select_topics(reader: Any, path: str | Path, image_topic: str | None = None,
 
 
 # --- transforms ------------------------------------------------------------------------------------------
-def _stamp(header: Any) -> float:
+def header_stamp(header: Any) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
 
-def _pose(p: Any) -> Pose:
+def ros_pose(p: Any) -> Pose:
     """A ROS ``geometry_msgs/Pose`` (position, orientation) → ``Pose``, quaternion normalised."""
     q = np.array([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w], dtype=np.float64)
     n = float(np.linalg.norm(q))
@@ -243,7 +243,7 @@ def _pose(p: Any) -> Pose:
     return Pose((float(p.position.x), float(p.position.y), float(p.position.z)), tuple(float(v) for v in q / n))
 
 
-def _transform(t: Any) -> Pose:
+def ros_transform(t: Any) -> Pose:
     """A ROS ``geometry_msgs/Transform`` (translation, rotation) → ``Pose``."""
     q = np.array([t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w], dtype=np.float64)
     n = float(np.linalg.norm(q))
@@ -265,18 +265,24 @@ class TfTree:
     static: dict[tuple[str, str], Pose] = field(default_factory=dict)
     dynamic: dict[tuple[str, str], list[StampedPose]] = field(default_factory=dict)
 
-    def add(self, msg: Any, static: bool) -> None:
+    def add(self, msg: Any, static: bool, keep: int | None = None) -> None:
+        """Add a ``TFMessage``; ``keep`` bounds each time series (a live stream), kept sorted as it grows."""
         for t in msg.transforms:
             parent, child = t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/")
             try:
-                pose = _transform(t.transform)
+                pose = ros_transform(t.transform)
             except ValueError as e:
                 log.warning("transform %s → %s skipped: %s", parent, child, e)
                 continue
             if static:
                 self.static[(parent, child)] = pose
-            else:
-                self.dynamic.setdefault((parent, child), []).append(StampedPose(_stamp(t.header), pose))
+                continue
+            series = self.dynamic.setdefault((parent, child), [])
+            series.append(StampedPose(header_stamp(t.header), pose))
+            if keep is not None:
+                if len(series) > 1 and series[-1].stamp < series[-2].stamp:
+                    series.sort(key=lambda p: p.stamp)
+                del series[:-keep]
 
     def finish(self) -> None:
         for k, v in self.dynamic.items():
@@ -467,7 +473,7 @@ class RosbagSource(Source):
         if t.msgtype == IMAGE and msg.encoding in DEPTH_ENCODINGS:
             raise BagError(f"bag {self.path}: topic {t.name} carries depth images ({msg.encoding}); fleetwatch "
                            "compares colour or grey images: choose another --image-topic")
-        if t.msgtype == COMPRESSED and _compressed_encoding(msg) is None:
+        if t.msgtype == COMPRESSED and compressed_encoding(msg) is None:
             raise BagError(f"bag {self.path}: topic {t.name} carries CompressedImage format {msg.format!r}; "
                            "fleetwatch reads jpeg and png")
 
@@ -480,16 +486,16 @@ class RosbagSource(Source):
         return Pose.from_matrix(pre @ pose.matrix() @ self._post)
 
     def _convert(self, msgtype: str, msg: Any) -> Event | None:
-        stamp = _stamp(msg.header)
+        stamp = header_stamp(msg.header)
         if msgtype in POSE_TYPES:
             p = msg.pose if msgtype == POSE_STAMPED else msg.pose.pose
             try:
-                return PoseEvent(stamp, self._map_base(stamp, _pose(p)))
+                return PoseEvent(stamp, self._map_base(stamp, ros_pose(p)))
             except ValueError as e:
                 log.warning("%s: pose at %.3f on %s skipped: %s", self.spec, stamp, self.selection.pose.name, e)
                 return None
         if msgtype == COMPRESSED:
-            enc = _compressed_encoding(msg)
+            enc = compressed_encoding(msg)
             data = bytes(msg.data)
             if self._size is None:
                 img = ImageEvent(stamp, self.camera, encoding=enc, data=data).bgr()
@@ -552,7 +558,7 @@ class RosbagSource(Source):
             reader.close()
 
 
-def _compressed_encoding(msg: Any) -> str | None:
+def compressed_encoding(msg: Any) -> str | None:
     """jpeg | png from a CompressedImage's ``format`` (``jpeg``, ``rgb8; jpeg compressed bgr8``) or magic bytes."""
     fmt = str(msg.format).lower()
     if "compresseddepth" in fmt.replace(" ", ""):
@@ -570,20 +576,20 @@ def _compressed_encoding(msg: Any) -> str | None:
 
 
 # --- source strings and CLI flags ------------------------------------------------------------------------
-OPTIONS = ("image_topic", "pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera")
+OPTIONS = ("image_topic", "pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera", "domain")
 
 
 def source_kwargs(options: dict[str, str]) -> dict[str, Any]:
     """Keyword arguments of ``RosbagSource`` from ``rosbag:PATH:k=v`` options (names as ``OPTIONS``)."""
-    return {k: v for k, v in options.items() if k in OPTIONS and v}
+    return {k: v for k, v in options.items() if k in OPTIONS and k != "domain" and v}
 
 
 def add_arguments(parser: Any) -> None:
     """The bag topic/frame flags, shared by ``agent``, ``replay``, ``store import`` and ``bag info``."""
-    g = parser.add_argument_group("ROS bags")
-    g.add_argument("--image-topic", default=None, help="bag image topic (Image or CompressedImage)")
-    g.add_argument("--pose-topic", default=None, help="bag pose topic (Odometry, PoseStamped, PoseWithCovariance…)")
-    g.add_argument("--camera-info-topic", default=None, help="bag CameraInfo topic")
+    g = parser.add_argument_group("ROS topics and frames (rosbag: and ros2: sources)")
+    g.add_argument("--image-topic", default=None, help="image topic (Image or CompressedImage)")
+    g.add_argument("--pose-topic", default=None, help="pose topic (Odometry, PoseStamped, PoseWithCovariance…)")
+    g.add_argument("--camera-info-topic", default=None, help="CameraInfo topic")
     g.add_argument("--base-frame", default=None, help="robot base frame (default: odometry child frame or base_link)")
     g.add_argument("--map-frame", default=None, help="map frame the poses are wanted in (default: map)")
 

@@ -10,6 +10,8 @@ Source strings (``kind:argument[:key=value]...``)::
     mcap:FILE.mcap[:robot=ID]                                a fleetwatch recording
     rosbag:BAG[:image_topic=T][:pose_topic=T][:camera_info_topic=T][:base_frame=F][:map_frame=F][:camera=NAME]
                                                              a ROS 1 or ROS 2 bag (``agents.rosbag``)
+    ros2:IMAGE_TOPIC:pose_topic=T[:camera_info_topic=T][:base_frame=F][:map_frame=F][:camera=NAME][:domain=N]
+                                                             a live rmw_zenoh robot (``agents.ros2_live``)
 
 Every source yields ``PoseEvent`` and ``ImageEvent`` in stamp order, stamps in the *source's* clock
 (seconds); the agent maps them onto the wall clock and paces publishing. Why one stream rather than two
@@ -34,7 +36,7 @@ from fleet.geometry import CameraModel, Pose, StampedPose
 
 log = logging.getLogger(__name__)
 
-KINDS = ("sim", "folder", "camera", "mcap", "rosbag")
+KINDS = ("sim", "folder", "camera", "mcap", "rosbag", "ros2")
 
 
 class SourceError(ValueError):
@@ -92,6 +94,7 @@ _OPTIONS: dict[str, tuple[str, ...]] = {
     "camera": ("poses", "camera"),
     "mcap": ("robot",),
     "rosbag": ("image_topic", "pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera"),
+    "ros2": ("pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera", "domain"),
 }
 
 
@@ -409,6 +412,10 @@ def open_source(spec: str, cameras: dict[str, tuple[CameraModel, Pose, float]] |
         from agents.rosbag import RosbagSource, source_kwargs
 
         return RosbagSource(spec, s.arg, cameras=cameras, progress=progress, **source_kwargs(o))
+    if s.kind == "ros2":
+        from agents import ros2_live
+
+        return ros2_live.Ros2Source(spec, s.arg, cameras=cameras, **ros2_live.source_kwargs(o))
     if s.kind == "camera":
         if "poses" in o and not Path(o["poses"]).is_file():
             raise SourceError(f"source {spec!r}: pose file {o['poses']} does not exist")

@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "store": ("store.cli", "record clean runs, serve references"),
     "detect-service": ("detector.service", "run the detector service on the bus"),
     "replay": ("store.replay", "publish an MCAP recording or a ROS bag into the bus"),
+    "ros2-out": ("monitor.ros2_out", "publish anomaly reports as ROS 2 topics (rmw_zenoh, vision_msgs)"),
     "bag": ("agents.rosbag_cli", "inspect a ROS 1 / ROS 2 bag: topics, and what fleetwatch reads from it"),
     "up": ("fleet.up", "run the whole local fleet demo on this machine"),
     "monitor": ("monitor.server", "serve the anomaly monitor web page"),
