@@ -15,6 +15,10 @@ installation and no bridge on the robot.
   poses that arrive before their transform are dropped, with one warning naming the frames.
 - The attachment's sequence numbers are tracked per publisher GID: ``counts.lost`` counts gaps.
 - Stamps are header stamps (the robot's clock); frames keep their JPEG/PNG bytes.
+- ``keys=bridge``: a DDS robot routed by zenoh-bridge-ros2dds instead (topic keys without types, CDR, no
+  attachment; types learnt from the bridge's liveliness tokens, ``fleet/ros.py``). Give topics with the
+  bridge's namespace (``ros2:/bot1/front/image_raw/compressed:keys=bridge``). ``/tf_static`` is received
+  only while subscribed (no history through the bridge): prefer a pose topic in the map frame.
 
 Zenoh callbacks only enqueue (images into a small queue where the newest wins: a robot's camera must
 not build a backlog); ``events()`` decodes on the agent's thread.
@@ -53,7 +57,8 @@ from fleet.geometry import CameraModel, Pose
 
 log = logging.getLogger(__name__)
 
-OPTIONS = ("pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera", "domain")
+OPTIONS = ("pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera", "domain", "keys")
+KEY_FORMATS = ("rmw_zenoh", "bridge")
 TF_KEEP = 2000  # samples kept per /tf edge (~100 s at 20 Hz)
 IMAGE_QUEUE = 4
 
@@ -75,9 +80,13 @@ class Ros2Source(Source):
 
     def __init__(self, spec: str, image_topic: str, *, pose_topic: str | None = None,
                  camera_info_topic: str | None = None, base_frame: str | None = None, map_frame: str = "map",
-                 camera: str | None = None, domain: int | str | None = None,
+                 camera: str | None = None, domain: int | str | None = None, keys: str = "rmw_zenoh",
                  cameras: dict[str, tuple[CameraModel, Pose, float]] | None = None) -> None:
         super().__init__(spec)
+        if keys not in KEY_FORMATS:
+            raise SourceError(f"source {spec!r}: keys={keys!r}; expected one of {', '.join(KEY_FORMATS)}")
+        self.bridge = keys == "bridge"
+        self._types: dict[str, str] = {}  # bridge mode: topic → ROS type, from the bridges' liveliness tokens
         try:
             self.image_topic = ros.check_topic(image_topic)
             if pose_topic is None:
@@ -110,6 +119,9 @@ class Ros2Source(Source):
         from zenoh import ext
 
         self._stop = stop
+        if self.bridge:
+            self._attach_bridge(session)
+            return
         sel = {role: ros.topic_selector(self.domain, t) for role, t in (
             ("image", self.image_topic), ("pose", self.pose_topic), ("info", self.info_topic), ("tf", "/tf"))}
         self._subs = [session.declare_subscriber(sel["image"], self._on_image),
@@ -121,6 +133,23 @@ class Ros2Source(Source):
             session, ros.topic_selector(self.domain, "/tf_static"), self._enqueue("tf_static"),
             history=ext.HistoryConfig(detect_late_publishers=True)))
         log.info("%s: subscribed to %s", self.spec, ", ".join([*sel.values(), "/tf_static"]))
+
+    def _attach_bridge(self, session: Any) -> None:
+        """zenoh-bridge-ros2dds keys: exact topic keys; types from the bridges' publisher tokens."""
+
+        import zenoh
+
+        def on_token(sample: Any) -> None:
+            parsed = ros.parse_bridge_token(str(sample.key_expr))
+            if parsed is not None and sample.kind == zenoh.SampleKind.PUT:
+                self._types[parsed[0]] = parsed[1]
+
+        self._subs.append(session.liveliness().declare_subscriber(ros.BRIDGE_PUBLISHERS, on_token, history=True))
+        roles = (("pose", self.pose_topic), ("info", self.info_topic), ("tf", "/tf"), ("tf_static", "/tf_static"))
+        self._subs.append(session.declare_subscriber(ros.bridge_key(self.image_topic), self._on_image))
+        self._subs += [session.declare_subscriber(ros.bridge_key(t), self._enqueue(r)) for r, t in roles]
+        log.info("%s: subscribed to bridged topics %s", self.spec,
+                 ", ".join([self.image_topic, *(t for _r, t in roles)]))
 
     @staticmethod
     def _sample(sample: Any) -> tuple[str, bytes, bytes | None]:
@@ -161,34 +190,44 @@ class Ros2Source(Source):
 
     def _decode(self, key: str, data: bytes, att: bytes | None, types: tuple[str, ...],
                 topic: str) -> tuple[str, Any] | None:
-        try:
-            k = ros.parse_topic_key(key)
-        except ros.RosContractError as e:
+        if self.bridge:  # a bridged key is the topic; its type comes from the bridge's token
+            msgtype, type_hash = self._types.get("/" + key), None
+            if msgtype is None:
+                self.counts.dropped += 1
+                self._warn_once(f"notype:{topic}", "%s: no zenoh-bridge-ros2dds publisher token for %s yet; "
+                                "its samples wait for one", self.spec, topic)
+                return None
+        else:
+            try:
+                k = ros.parse_topic_key(key)
+            except ros.RosContractError as e:
+                self.counts.bad += 1
+                self._warn_once(f"key:{key}", "%s: skipping a sample on %s: %s", self.spec, key, e)
+                return None
+            msgtype, type_hash = k.msgtype, k.type_hash
+        if msgtype not in types:
             self.counts.bad += 1
-            self._warn_once(f"key:{key}", "%s: skipping a sample on %s: %s", self.spec, key, e)
+            self._warn_once(f"type:{topic}:{msgtype}", "%s: topic %s has message type %s, which fleetwatch "
+                            "cannot read here (expected %s)", self.spec, topic, msgtype, " or ".join(types))
             return None
-        if k.msgtype not in types:
-            self.counts.bad += 1
-            self._warn_once(f"type:{topic}:{k.msgtype}", "%s: topic %s has message type %s, which fleetwatch "
-                            "cannot read here (expected %s)", self.spec, topic, k.msgtype, " or ".join(types))
-            return None
-        if k.type_hash != ros.rihs01(k.msgtype):
-            self._warn_once(f"hash:{topic}", "%s: topic %s type %s has hash %s, fleetwatch's (Jazzy) is %s; decoding "
-                            "anyway", self.spec, topic, k.msgtype, k.type_hash, ros.rihs01(k.msgtype))
+        if type_hash is not None and type_hash != ros.rihs01(msgtype):
+            self._warn_once(f"hash:{topic}", "%s: topic %s type %s has hash %s, fleetwatch's (Jazzy) is %s; "
+                            "decoding anyway", self.spec, topic, msgtype, type_hash, ros.rihs01(msgtype))
         a = ros.decode_attachment(att)
         if a is None:
-            self.counts.no_attachment += 1
-            self._warn_once(f"att:{topic}", "%s: samples on %s carry no rmw_zenoh attachment", self.spec, topic)
+            if not self.bridge:  # the bridge sends none
+                self.counts.no_attachment += 1
+                self._warn_once(f"att:{topic}", "%s: samples on %s carry no rmw_zenoh attachment", self.spec, topic)
         else:
             last = self._last_seq.get(a.gid)
             if last is not None and a.seq > last + 1:
                 self.counts.lost += a.seq - last - 1
             self._last_seq[a.gid] = a.seq
         try:
-            return k.msgtype, ros.deserialize(data, k.msgtype)
+            return msgtype, ros.deserialize(data, msgtype)
         except Exception as e:
             self.counts.bad += 1
-            self._warn_once(f"cdr:{topic}", "%s: a %s on %s does not decode (%s)", self.spec, k.msgtype, topic, e)
+            self._warn_once(f"cdr:{topic}", "%s: a %s on %s does not decode (%s)", self.spec, msgtype, topic, e)
             return None
 
     def _image(self, key: str, data: bytes, att: bytes | None) -> ImageEvent | None:

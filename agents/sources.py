@@ -11,6 +11,7 @@ Source strings (``kind:argument[:key=value]...``)::
     rosbag:BAG[:image_topic=T][:pose_topic=T][:camera_info_topic=T][:base_frame=F][:map_frame=F][:camera=NAME]
                                                              a ROS 1 or ROS 2 bag (``agents.rosbag``)
     ros2:IMAGE_TOPIC:pose_topic=T[:camera_info_topic=T][:base_frame=F][:map_frame=F][:camera=NAME][:domain=N]
+        [:keys=rmw_zenoh|bridge]
                                                              a live rmw_zenoh robot (``agents.ros2_live``)
 
 Every source yields ``PoseEvent`` and ``ImageEvent`` in stamp order, stamps in the *source's* clock
@@ -94,7 +95,7 @@ _OPTIONS: dict[str, tuple[str, ...]] = {
     "camera": ("poses", "camera"),
     "mcap": ("robot",),
     "rosbag": ("image_topic", "pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera"),
-    "ros2": ("pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera", "domain"),
+    "ros2": ("pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera", "domain", "keys"),
 }
 
 

@@ -15,6 +15,11 @@ encoding changed to zenoh-ext serialization in 0.2.4, issue #605). In short:
 - **liveliness** (graph discovery: ``ros2 topic list``): ``@ros2_lv/<domain>/<zid>/<node_id>/<entity_id>/
   <kind>/<enclave>/<namespace>/<node>[/<topic>/<type>/<hash>/<qos>]``, names mangled ``/`` → ``%``.
 
+**zenoh-bridge-ros2dds** (a DDS robot bridged onto Zenoh) uses a simpler layout, also here: data on
+``<bridge namespace>/<topic>`` (no leading ``/``, no type, no attachment), CDR payloads, and one liveliness
+token per routed publisher, ``@ros2_lv/<zenoh id>/MP/<key, / → §>/<ROS type, / → §>/<qos>`` — where the
+type of a topic is learnt (format of eclipse-zenoh/zenoh-plugin-ros2dds ``liveliness_mgt.rs``).
+
 Why a module in ``fleet/``: the agent (ROS 2 robots in) and the monitor side (anomalies out) both speak
 it; like ``fleet/keys.py``, nobody writes an rmw_zenoh key by hand.
 """
@@ -185,6 +190,36 @@ def entity_token(domain: int, zid: str, node_id: int, entity_id: int, kind: str,
         raise RosContractError(f"entity kind {kind!r}: expected one of {', '.join(ENTITY_KINDS[1:])}")
     return (f"{ADMIN_SPACE}/{domain}/{zid}/{node_id}/{entity_id}/{kind}/%/{mangle(namespace)}/{ros_name(node)}/"
             f"{mangle(check_topic(topic))}/{dds_type(msgtype)}/{type_hash or rihs01(msgtype)}/{qos}")
+
+
+# --- zenoh-bridge-ros2dds ------------------------------------------------------------------------------
+BRIDGE_PUBLISHERS = "@ros2_lv/*/MP/**"  # every publisher routed by any bridge
+_BRIDGE_SLASH = "§"
+
+
+def bridge_key(topic: str) -> str:
+    """The Zenoh key a bridge routes ``topic`` on (include the bridge's namespace in ``topic``)."""
+    return check_topic(topic).lstrip("/")
+
+
+def bridge_token(zid: str, topic: str, msgtype: str, qos: str = ":::") -> str:
+    """A bridge's liveliness token for a routed publisher (what ``parse_bridge_token`` reads)."""
+    return (f"{ADMIN_SPACE}/{zid}/MP/{bridge_key(topic).replace('/', _BRIDGE_SLASH)}/"
+            f"{msgtype.replace('/', _BRIDGE_SLASH)}/{qos}")
+
+
+def parse_bridge_token(key: str) -> tuple[str, str] | None:
+    """(topic, ROS type) of a bridge publisher token; None for any other key (an rmw_zenoh token)."""
+    parts = str(key).split("/")
+    if len(parts) != 6 or parts[0] != ADMIN_SPACE or parts[2] != "MP":
+        return None
+    topic, msgtype = "/" + parts[3].replace(_BRIDGE_SLASH, "/"), parts[4].replace(_BRIDGE_SLASH, "/")
+    if not _MSGTYPE.match(msgtype):
+        return None
+    try:
+        return check_topic(topic), msgtype
+    except RosContractError:
+        return None
 
 
 # --- types and CDR ---------------------------------------------------------------------------------------

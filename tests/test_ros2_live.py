@@ -217,3 +217,59 @@ def test_anomalies_reach_a_ros2_subscriber_as_detection2darray(router, write_fle
     assert len(mp) == 1 and mp[0].endswith(f"/fleetwatch/%fleetwatch%r_1%front%anomalies/"
                                            f"vision_msgs::msg::dds_::Detection2DArray_/{DETECTIONS_HASH}/::,10:,:,:,,")
     assert any(tok.endswith("/0/0/NN/%/%/fleetwatch") for tok in tokens)
+
+
+def test_agent_takes_a_dds_robot_through_zenoh_bridge_ros2dds(router, write_fleet, collect):
+    """The bridge's layout: topic keys without types or attachment, types in its publisher tokens."""
+    from agents import agent
+    from agents.ros2_live import Ros2Source
+
+    assert ros.parse_bridge_token(ros.bridge_token("abc", "/bot1/odom", "nav_msgs/msg/Odometry")) \
+        == ("/bot1/odom", "nav_msgs/msg/Odometry")
+    assert ros.parse_bridge_token(TALKER_TOKEN) is None
+    conf = write_fleet(router.endpoint, ["r1"])
+    src = Ros2Source("ros2:bridge", "/bot1/front/image_raw/compressed", pose_topic="/bot1/pose", keys="bridge")
+    stop = threading.Event()
+    t = threading.Thread(target=agent.main, args=(conf, "r1", src),
+                         kwargs=dict(agent_conf={"frame_congestion": "block"}, stop_event=stop))
+    T = ros.typestore().types
+    with bus.open_session(bus.client_of(conf.bus)) as bridge_s, bus.open_session(bus.client_of(conf.bus)) as fleet_s:
+        frames = collect(fleet_s, keys.image(conf.site, "r1", "front"), messages.Frame)
+        poses = collect(fleet_s, keys.pose(conf.site, "r1"), messages.PoseMsg)
+        zid = str(bridge_s.info.zid())
+        tokens = [bridge_s.liveliness().declare_token(ros.bridge_token(zid, topic, typ)) for topic, typ in (
+            ("/bot1/front/image_raw/compressed", "sensor_msgs/msg/CompressedImage"),
+            ("/bot1/pose", "geometry_msgs/msg/PoseStamped"))]
+        img_pub = bridge_s.declare_publisher("bot1/front/image_raw/compressed")
+        pose_pub = bridge_s.declare_publisher("bot1/pose")
+        t.start()
+        try:
+            assert _wait_until(lambda: img_pub.matching_status.matching and pose_pub.matching_status.matching)
+            time.sleep(0.3)  # the tokens' history reaches the source
+            sent = []
+            for i in range(3):
+                ns = 400 * 10**9 + i * 200_000_000
+                hdr = T["std_msgs/msg/Header"](T["builtin_interfaces/msg/Time"](ns // 10**9, ns % 10**9), "map")
+                p = base_pose(0.1 * i)
+                pose_pub.put(ros.serialize(T["geometry_msgs/msg/PoseStamped"](hdr, T["geometry_msgs/msg/Pose"](
+                    T["geometry_msgs/msg/Point"](*p.position), T["geometry_msgs/msg/Quaternion"](*p.orientation))),
+                    "geometry_msgs/msg/PoseStamped"))
+                ok, buf = cv2.imencode(".jpg", view(0.1 * i), [cv2.IMWRITE_JPEG_QUALITY, 90])
+                jpeg = np.frombuffer(buf.tobytes(), np.uint8)
+                cam_hdr = T["std_msgs/msg/Header"](hdr.stamp, "front_optical")
+                img = T["sensor_msgs/msg/CompressedImage"](cam_hdr, "jpeg", jpeg)
+                img_pub.put(ros.serialize(img, "sensor_msgs/msg/CompressedImage"))
+                sent.append((ns / 1e9, buf.tobytes(), p))
+                time.sleep(0.2)
+            assert frames.wait_for(lambda x: len(x) >= 3, 10) and poses.wait_for(lambda x: len(x) >= 3, 10)
+        finally:
+            stop.set()
+            t.join(20)
+            img_pub.undeclare()
+            pose_pub.undeclare()
+            for tok in tokens:
+                tok.undeclare()
+    assert [(f.stamp, f.data) for f in frames.snapshot()] == [(s, d) for s, d, _p in sent]
+    assert all(np.abs(a.pose.matrix() - p.matrix()).max() < 1e-9
+               for a, (_s, _d, p) in zip(poses.snapshot(), sent, strict=True))
+    assert src.counts.no_attachment == 0 and src.counts.bad == 0
