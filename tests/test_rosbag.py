@@ -108,7 +108,8 @@ class _Bag:
 
 
 def write_bag(path: Path, storage: str, *, query: bool = False, images: bool = True, tf_static: bool = True,
-              map_odom: bool = True, extra: tuple[str, ...] = (), depth: bool = False) -> Path:
+              map_odom: bool = True, extra: tuple[str, ...] = (), depth: bool = False, pose_type: str = "odom",
+              raw_encoding: str = "rgb8", pose_frame: str | None = None) -> Path:
     """The corridor run as a robot's bag (see the module docstring); returns what to open."""
     bag_path = path.with_suffix(".bag") if storage == "ros1" else path
     with _Bag(bag_path, storage) as b:
@@ -128,10 +129,19 @@ def write_bag(path: Path, storage: str, *, query: bool = False, images: bool = T
                        b.m("geometry_msgs/msg/Quaternion", *p.orientation))
             twist = b.m("geometry_msgs/msg/Twist", b.m("geometry_msgs/msg/Vector3", 0.0, 0.0, 0.0),
                         b.m("geometry_msgs/msg/Vector3", 0.0, 0.0, 0.0))
-            b.write("/odom", "nav_msgs/msg/Odometry", b.m(
-                "nav_msgs/msg/Odometry", b.header(ns, "odom"), "base_link",
-                b.m("geometry_msgs/msg/PoseWithCovariance", pose, zeros),
-                b.m("geometry_msgs/msg/TwistWithCovariance", twist, zeros)), ns + 2_000_000)
+            frame = pose_frame or ("odom" if map_odom else "map")
+            if pose_type == "odom":
+                b.write("/odom", "nav_msgs/msg/Odometry", b.m(
+                    "nav_msgs/msg/Odometry", b.header(ns, frame), "base_link",
+                    b.m("geometry_msgs/msg/PoseWithCovariance", pose, zeros),
+                    b.m("geometry_msgs/msg/TwistWithCovariance", twist, zeros)), ns + 2_000_000)
+            elif pose_type == "pose":
+                b.write("/pose", "geometry_msgs/msg/PoseStamped",
+                        b.m("geometry_msgs/msg/PoseStamped", b.header(ns, frame), pose), ns + 2_000_000)
+            else:
+                b.write("/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", b.m(
+                    "geometry_msgs/msg/PoseWithCovarianceStamped", b.header(ns, frame),
+                    b.m("geometry_msgs/msg/PoseWithCovariance", pose, zeros)), ns + 2_000_000)
             if i % 4 or not images:
                 continue
             k = i // 4
@@ -139,9 +149,11 @@ def write_bag(path: Path, storage: str, *, query: bool = False, images: bool = T
                 continue
             img = frame_image(k, query)
             late = ns + 80_000_000  # logged 80 ms after capture, after the next odometry
-            rgb = np.ascontiguousarray(img[:, :, ::-1]).reshape(-1)
-            b.write(RAW, "sensor_msgs/msg/Image", b.m("sensor_msgs/msg/Image", b.header(ns, "front_optical"),
-                                                      SIZE[1], SIZE[0], "rgb8", 0, SIZE[0] * 3, rgb), late)
+            raw = {"rgb8": img[:, :, ::-1], "bgr8": img, "mono8": img[:, :, 1]}[raw_encoding]
+            step = SIZE[0] * (1 if raw_encoding == "mono8" else 3)
+            b.write(RAW, "sensor_msgs/msg/Image", b.m(
+                "sensor_msgs/msg/Image", b.header(ns, "front_optical"), SIZE[1], SIZE[0], raw_encoding, 0, step,
+                np.ascontiguousarray(raw).reshape(-1)), late)
             b.write(COMPRESSED, "sensor_msgs/msg/CompressedImage", b.m(
                 "sensor_msgs/msg/CompressedImage", b.header(ns, "front_optical"), "jpeg",
                 np.frombuffer(jpeg(img), np.uint8)), late)
@@ -211,6 +223,26 @@ def test_each_storage_reads_as_the_run_it_was_made_from(bags, storage, topic):
     assert src.distortion == {"model": "plumb_bob", "coefficients": [0.01, 0.0, 0.0, 0.0, 0.0]}
 
 
+@pytest.mark.parametrize("pose_type, raw_encoding", [("pose", "bgr8"), ("pose_cov", "mono8")])
+def test_pose_types_and_raw_encodings(tmp_path, pose_type, raw_encoding):
+    """PoseStamped / PoseWithCovarianceStamped already in the map (no /tf needed); bgr8 and mono8 images."""
+    from agents.rosbag import RosbagSource
+    from agents.sources import ImageEvent, PoseEvent
+
+    bag = write_bag(tmp_path / "b", "sqlite3", map_odom=False, pose_type=pose_type, raw_encoding=raw_encoding)
+    src = RosbagSource("t", bag, image_topic=RAW)
+    assert src.selection.pose.name == "/pose" and src.pose_frame == "map" and src.base_frame == "base_link"
+    events = list(src.events())
+    poses = [e for e in events if isinstance(e, PoseEvent)]
+    assert all(_same_pose(p.pose, w[1]) for p, w in zip(poses, _expected_poses(), strict=True))
+    frames = [e for e in events if isinstance(e, ImageEvent)]
+    for k, f in enumerate(frames):
+        img = frame_image(k, False)
+        want = img if raw_encoding == "bgr8" else np.repeat(img[:, :, 1:2], 3, axis=2)
+        assert np.array_equal(f.bgr(), want)
+    assert len(frames) == 15
+
+
 def test_ambiguous_topics_are_listed_and_bag_info_shows_the_choice(bags, capsys):
     from agents.rosbag import BagError, RosbagSource
     from fleet.cli import main
@@ -269,7 +301,7 @@ def _truncate(bag: Path) -> Path:
     ("no such topic", lambda p: write_bag(p, "ros1"), ("--image-topic", "/rear/image"), "no topic '/rear/image'"),
     ("missing mounting", lambda p: write_bag(p, "mcap", tf_static=False), ("--image-topic", RAW),
      "no transform from base frame 'base_link' to camera frame 'front_optical'"),
-    ("missing map", lambda p: write_bag(p, "ros1", map_odom=False), ("--image-topic", RAW),
+    ("missing map", lambda p: write_bag(p, "ros1", map_odom=False, pose_frame="odom"), ("--image-topic", RAW),
      "in frame 'odom' and there is no transform from 'map' to 'odom'"),
     ("truncated sqlite3", lambda p: _truncate(write_bag(p, "sqlite3")), ("--image-topic", RAW),
      "damaged or truncated?"),
