@@ -1,6 +1,7 @@
 """Read speed of ROS 2 bags against fleetwatch's native MCAP: image frames per second, 640×480.
 
-Usage: ``python benchmarks/bench_rosbag.py [--frames N] [--rounds R] [--dir DIR]``.
+Usage: ``python benchmarks/bench_rosbag.py [--frames N] [--rounds R] [--dir DIR]`` (needs
+``pip install mcap-ros2-support``, which fleetwatch itself does not depend on).
 
 Writes one simulated run (``agents.sim``, 640×480, frames at 5 Hz cycled from 30 rendered ones, odometry
 at 20 Hz) in each layout — a ROS 2 bag in mcap and in sqlite3 storage (rosbags' writer,
