@@ -1,5 +1,6 @@
-"""``fleetwatch ros2-out``: every anomaly report also as a ROS 2 topic on rmw_zenoh, for ROS 2 nodes (RViz,
-a mission planner) with no bridge.
+"""``fleetwatch ros2-out``: anomaly reports as ROS 2 topics on rmw_zenoh (vision_msgs/msg/Detection2DArray).
+
+For ROS 2 nodes (RViz, a mission planner) on rmw_zenoh, with no bridge.
 
 Each ``AnomalyReport`` heard on ``fleet/@v1/{site}/{robot_id}/anomalies/{camera}`` is published as a
 ``vision_msgs/msg/Detection2DArray`` on ``<namespace>/<robot_id>/<camera>/anomalies`` (default namespace
