@@ -391,10 +391,14 @@ class RosbagSource(Source):
                            "is it damaged or truncated?") from e
         finally:
             reader.close()
-        if cameras and self.camera in cameras:  # the robot's fleet.toml says otherwise: the detector uses that
-            model, ext, _rate = cameras[self.camera]
-            bag_model, bag_ext = self.cameras[self.camera]
-            if bag_model != model:
+        # the camera of fleet.toml this one publishes as (same name, or the robot's only camera)
+        conf_cam = self.camera if cameras and self.camera in cameras else \
+            next(iter(cameras)) if cameras and len(cameras) == 1 else None
+        if conf_cam is not None:  # where fleet.toml says otherwise, the detector uses fleet.toml's
+            model, ext, _rate = cameras[conf_cam]
+            bag_model = self.model
+            bag_ext = self.extrinsics
+            if bag_model is not None and bag_model != model:
                 log.warning("%s: camera %s intrinsics in the bag %s differ from fleet.toml %s; the detector "
                             "uses fleet.toml's", spec, self.camera, bag_model, model)
             if np.abs(bag_ext.matrix() - ext.matrix()).max() > 1e-3:
@@ -430,7 +434,8 @@ class RosbagSource(Source):
         self.base_frame = (base_frame or child or "base_link").lstrip("/")
         self.pose_frame, self.pose_child = pose_frame, child or self.base_frame
         self.tf = read_tf(reader)
-        where = f"on {' or '.join(t for t in TF_TOPICS if t in {c.topic for c in reader.connections}) or 'no /tf'}"
+        have = [t for t in TF_TOPICS if t in {c.topic for c in reader.connections}]
+        where = f"on {' or '.join(have)}" if have else "(the bag has no /tf or /tf_static)"
         seen = f"(frames with transforms: {', '.join(self.tf.frames) or 'none'})"
         ext_chain = self.tf.path(self.base_frame, self.camera_frame, static_only=True)
         if ext_chain is None:

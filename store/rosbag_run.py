@@ -136,6 +136,10 @@ def run_replay(args: argparse.Namespace) -> int:
     from fleet import config, procs
 
     conf = config.load(args.config)
+    if args.robot:
+        print(f"fleetwatch replay: {args.file} is a bag, which holds one robot: name it with --as, not --robot",
+              file=sys.stderr)
+        return 2
     robot_id = replay_robot(conf, args.file, args.as_robot)
     try:
         with procs.stop_on_signals() as stop:

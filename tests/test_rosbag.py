@@ -315,9 +315,10 @@ def test_bad_bags_are_clear_errors_and_import_writes_nothing(tmp_path, cfg, case
     assert r.returncode == 2, r.stderr
     assert message in r.stderr and str(bag) in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not out.exists() and not out.with_name(out.name + ".partial").exists()
-    r = subprocess.run([*FLEETWATCH, "agent", "--robot", "r1", "--source", f"rosbag:{bag}", "--config", str(cfg),
-                        *flags], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+    for cmd in (["agent", "--robot", "r1", "--source", f"rosbag:{bag}"], ["replay", str(bag), "--as", "r1"]):
+        r = subprocess.run([*FLEETWATCH, *cmd, "--config", str(cfg), *flags], capture_output=True, text=True,
+                           timeout=60)  # cfg's router endpoint is closed: a bad bag is refused before the bus
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, (cmd, r.stderr)
 
 
 def test_a_truncated_bag_is_refused_before_anything_is_written(tmp_path, cfg):
@@ -467,3 +468,18 @@ def test_bag_replays_give_the_reports_of_the_native_run(tmp_path_factory, router
             assert (b.report.status, b.stamp) == (a.report.status, a.stamp), (name, seq)
             assert [g.bbox for g in b.report.regions] == [g.bbox for g in a.report.regions], (name, seq)
             assert b.reference_id == a.reference_id and _same_pose(b.camera_pose, a.camera_pose, 1e-6), (name, seq)
+
+
+def test_a_bag_that_disagrees_with_fleet_toml_is_reported(bags, caplog):
+    """The detector uses fleet.toml's camera: a bag with other intrinsics or mounting says so."""
+    from agents.rosbag import RosbagSource
+
+    other = CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0)
+    with caplog.at_level("WARNING"):
+        RosbagSource("t", bags["mcap"], image_topic=RAW, cameras={"cam": (other, Pose((0.0, 0.0, 1.0)), 5.0)})
+    text = caplog.text
+    assert "intrinsics in the bag" in text and "extrinsics in the bag" in text and "fleet.toml" in text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        RosbagSource("t", bags["mcap"], image_topic=RAW, cameras={"front": (MODEL, EXTRINSICS, 5.0)})
+    assert "differ from fleet.toml" not in caplog.text
