@@ -191,11 +191,21 @@ def main(conf: FleetConfig, robot_id: str, source: str | Source, *, agent_conf: 
 
 
 def _wait_subscribers(pubs: list[Any], timeout: float, stop: Any) -> None:
-    """Wait until anyone subscribes to one of the robot's keys (or the timeout): a detector or recorder."""
+    """Wait until anyone subscribes to one of the robot's keys (or the timeout): a detector or recorder.
+
+    Once one key has a subscriber, the others get up to 0.5 s more: a subscription to the whole robot
+    reaches each publisher separately, and a frame put before its publisher knows is not sent.
+    """
     end = time.monotonic() + timeout
+    grace_end: float | None = None
     while timeout > 0 and time.monotonic() < end and not stop.is_set():
-        if any(p.matching_status.matching for p in pubs):
+        matched = [p.matching_status.matching for p in pubs]
+        if all(matched):
             return
+        if any(matched):
+            grace_end = grace_end if grace_end is not None else time.monotonic() + 0.5
+            if time.monotonic() >= grace_end:
+                return
         stop.wait(0.05)
     if timeout > 0 and not stop.is_set():
         log.warning("no subscriber after %.1f s; publishing anyway", timeout)

@@ -442,9 +442,11 @@ def test_bag_replays_give_the_reports_of_the_native_run(tmp_path_factory, router
         assert d_ready.wait(60)
         with bus.open_session(bus.client_of(conf.bus)) as client:
             col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
-            replay.replay(client, _native_query(d / "native.mcap"), conf.site, rate=2.0)
+            # each replay's publishers are new: wait until they know the detector's subscription
+            replay.replay(client, _native_query(d / "native.mcap"), conf.site, rate=2.0, wait_subscribers_s=5)
             for s in STORAGES:
-                replay_bag(conf, query[s], robots[s], rate=2.0, options={"image_topic": COMPRESSED})
+                replay_bag(conf, query[s], robots[s], rate=2.0, options={"image_topic": COMPRESSED},
+                           wait_subscribers_s=5)
             n = DURATION_S * 5
             col.wait_for(lambda items: len(items) >= n * len(robots), 20)
             time.sleep(0.5)
