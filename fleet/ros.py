@@ -1,8 +1,9 @@
 """The rmw_zenoh contract: how a ROS 2 topic looks on a Zenoh bus (keys, attachment, type hashes,
 liveliness tokens), so fleetwatch reads ROS 2 robots and ROS 2 nodes read fleetwatch with no bridge.
 
-Format followed: ``ros2/rmw_zenoh`` ``docs/design.md`` as of rmw_zenoh_cpp 0.2.5 (Jazzy; the attachment
-encoding changed to zenoh-ext serialization in 0.2.4, issue #605). In short:
+Format followed: ``ros2/rmw_zenoh`` ``docs/design.md`` (repository commit 2feea92b), i.e. rmw_zenoh_cpp 0.2.4
+and later on Jazzy — 0.2.4 changed the attachment to zenoh-ext serialization (#605); the newest release
+in its changelog is 0.2.5 (2025-06-18). In short:
 
 - **data key**: ``<domain_id>/<fully qualified topic without the leading />/<DDS type name>/<type hash>``,
   e.g. ``0/chatter/std_msgs::msg::dds_::String_/RIHS01_df668c74…``; payload = CDR with its 4-byte

@@ -84,12 +84,21 @@ class _Pub:
 class Ros2Out:
     """Publishers and liveliness tokens on one session; ``publish(report)`` from one thread."""
 
-    def __init__(self, session: Any, domain: int, namespace: str = "/fleetwatch") -> None:
+    def __init__(self, session: Any, domain: int, namespace: str = "/fleetwatch",
+                 cameras: list[tuple[str, str]] = ()) -> None:
+        """``cameras``: (robot_id, camera) pairs whose topics are declared now (``ros2 topic list`` shows
+        them at once, and a ROS node already listening is matched before the first report)."""
         self.session, self.domain, self.namespace = session, domain, namespace
         self.zid = str(session.info.zid())
         self.node_token = session.liveliness().declare_token(ros.node_token(domain, self.zid, 0, NODE))
         self.pubs: dict[str, _Pub] = {}
         self.sent = 0
+        for robot_id, camera in cameras:
+            self._pub(anomalies_topic(robot_id, camera, namespace))
+        end = time.monotonic() + 0.5  # a put before its publisher knows a subscriber is not sent
+        while self.pubs and time.monotonic() < end and \
+                not all(p.publisher.matching_status.matching for p in self.pubs.values()):
+            time.sleep(0.02)
 
     def _pub(self, topic: str) -> _Pub:
         p = self.pubs.get(topic)
@@ -143,7 +152,7 @@ def main(conf: FleetConfig, stop_event: threading.Event | Any = None, *, domain:
             log.warning("ros2-out: queue full, a report dropped")
 
     with bus.open_session(cfg) as session:
-        out = Ros2Out(session, d, namespace)
+        out = Ros2Out(session, d, namespace, [(r.robot_id, c.name) for r in conf.robots for c in r.cameras])
         sub = session.declare_subscriber(keys.all_anomalies(conf.site), cb)
         log.info("ros2-out: site %s anomalies → ROS 2 domain %d under %s", conf.site, d, namespace)
         if ready_event is not None:

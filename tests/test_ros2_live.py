@@ -62,11 +62,18 @@ class RosRobot:
         self.pubs: dict[str, tuple] = {}
         self.T = ros.typestore().types
 
-    def put(self, topic: str, msgtype: str, msg, seq: int | None = None) -> None:
+    def declare(self, topic: str, msgtype: str) -> str:
         k = ros.topic_key(self.domain, topic, msgtype)
         if k not in self.pubs:
             self.pubs[k] = [self.s.declare_publisher(k), 0, ros.new_gid()]
-        p = self.pubs[k]
+        return k
+
+    def matched(self) -> bool:
+        """Every publisher knows a subscriber (a put before that is not sent)."""
+        return all(p[0].matching_status.matching for p in self.pubs.values())
+
+    def put(self, topic: str, msgtype: str, msg, seq: int | None = None) -> None:
+        p = self.pubs[self.declare(topic, msgtype)]
         n = p[1] if seq is None else seq
         p[0].put(ros.serialize(msg, msgtype), attachment=ros.encode_attachment(n, time.time_ns(), p[2]))
         p[1] = n + 1
@@ -106,9 +113,11 @@ def test_agent_takes_a_live_rmw_zenoh_robot(router, write_fleet, collect):
         T = robot.T
         t.start()
         try:
-            probe = robot_s.declare_publisher(ros.topic_key(0, "/odom", "nav_msgs/msg/Odometry"))
-            assert _wait_until(lambda: probe.matching_status.matching), "the agent never subscribed"
-            probe.undeclare()
+            for topic, typ in (("/odom", "nav_msgs/msg/Odometry"), ("/tf", "tf2_msgs/msg/TFMessage"),
+                               ("/front/image_raw/compressed", "sensor_msgs/msg/CompressedImage"),
+                               ("/front/image_raw/compressed", "std_msgs/msg/String")):
+                robot.declare(topic, typ)
+            assert _wait_until(robot.matched), "the agent never subscribed"
             t0 = 300 * 10**9
             tf = T["geometry_msgs/msg/TransformStamped"](
                 robot.header(t0, "map"), "odom", T["geometry_msgs/msg/Transform"](
@@ -183,11 +192,11 @@ def test_anomalies_reach_a_ros2_subscriber_as_detection2darray(router, write_fle
         messages.AnomalyReport("r-1", "front", 1765000000.45, 8, "d1", Report("ok", image_size=(320, 240))),
         messages.AnomalyReport("r-1", "front", 1765000000.65, 9, "d1", Report("cannot_compare", reason="no reference")),
     ]
-    t.start()
-    try:
-        assert ready.wait(20)
-        with bus.open_session(bus.client_of(conf.bus)) as node, bus.open_session(bus.client_of(conf.bus)) as det:
-            sub = node.declare_subscriber(key, on_sample)
+    with bus.open_session(bus.client_of(conf.bus)) as node, bus.open_session(bus.client_of(conf.bus)) as det:
+        sub = node.declare_subscriber(key, on_sample)  # a ROS node already listening when ros2-out starts
+        t.start()
+        try:
+            assert ready.wait(20)
             pub = det.declare_publisher(keys.anomalies(conf.site, "r-1", "front"))
             assert _wait_until(lambda: pub.matching_status.matching)
             t_put = time.time_ns()
@@ -196,11 +205,11 @@ def test_anomalies_reach_a_ros2_subscriber_as_detection2darray(router, write_fle
             assert _wait_until(lambda: len(got) >= 2)
             time.sleep(0.3)
             tokens = sorted(str(r.ok.key_expr) for r in node.liveliness().get("@ros2_lv/0/**", timeout=2) if r.ok)
-            sub.undeclare()
             pub.undeclare()
-    finally:
-        stop.set()
-        t.join(20)
+        finally:
+            stop.set()
+            t.join(20)
+            sub.undeclare()
     assert len(got) == 2  # the cannot_compare report is not a detection
     msgs = [ros.deserialize(data, "vision_msgs/msg/Detection2DArray") for _k, data, _a in got]
     a, b = msgs
