@@ -80,17 +80,20 @@ def is_bag(path: str | Path) -> bool:
         return (p / "metadata.yaml").is_file()
     if p.suffix in (".bag", ".db3"):
         return True
-    if p.suffix != ".mcap" or not p.is_file():
-        return False
+    return p.suffix == ".mcap" and p.is_file() and mcap_profile(p) == "ros2"
+
+
+def mcap_profile(path: Path) -> str | None:
+    """The profile in an MCAP file's header (``ros2``, ``fleetwatch``), None when it is not an MCAP file."""
     from mcap.records import Header
     from mcap.stream_reader import StreamReader
 
     try:
-        with p.open("rb") as f:
+        with path.open("rb") as f:
             first = next(iter(StreamReader(f).records), None)
-    except Exception:  # not an MCAP at all: not ours to judge here, the MCAP reader will say why
-        return False
-    return isinstance(first, Header) and first.profile == "ros2"
+    except Exception:  # not an MCAP at all: the caller's reader will say why
+        return None
+    return first.profile if isinstance(first, Header) else None
 
 
 def default_typestore() -> Any:
@@ -107,8 +110,11 @@ def open_reader(path: str | Path) -> Any:
     p = Path(path)
     if not p.exists():
         raise BagError(f"bag {p} does not exist")
-    reader = AnyReader([p], default_typestore=default_typestore())
+    if p.suffix == ".mcap" and p.is_file() and mcap_profile(p) not in ("ros2", None):
+        raise BagError(f"bag {p}: an MCAP file of profile {mcap_profile(p)!r}, not a ROS 2 bag (a fleetwatch "
+                       f"recording is read as mcap:{p}, or replayed as it is)")
     try:
+        reader = AnyReader([p], default_typestore=default_typestore())
         reader.open()
     except Exception as e:  # AnyReaderError, and the storage plugins' own errors on damaged files
         raise BagError(f"bag {p}: cannot be read ({type(e).__name__}: {e}); is it damaged or truncated?") from e
@@ -141,6 +147,8 @@ def camera_name(topic: str) -> str:
 
 
 def camera_namespace(topic: str) -> str:
+    """The namespace of a camera's topics: ``/front/image_raw/compressed`` → ``/front`` (where
+    image_transport puts ``camera_info``)."""
     parts = [p for p in topic.strip("/").split("/") if p]
     while parts and parts[-1] in _CAMERA_LEAVES:
         parts.pop()
