@@ -1,7 +1,8 @@
 """Robot agent: publish a robot's camera frames and base poses on the Zenoh bus, from any source.
 
 ``fleetwatch agent --robot r1 --source sim:office:seed=1:kind=query`` (or ``folder:RUN``, ``camera:0``,
-``mcap:FILE``). Frames go to ``keys.image``, poses to ``keys.pose``, each put with
+``mcap:FILE``, ``rosbag:BAG`` with ``--image-topic`` ... as in ``agents/rosbag.py``). Frames go to
+``keys.image``, poses to ``keys.pose``, each put with
 ``messages.attachment(seq, robot_id)``; the agent holds the liveliness token ``keys.robot_alive`` while
 it runs, so detectors and the monitor see robots come and go.
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import threading
 import time
@@ -167,6 +169,9 @@ def main(conf: FleetConfig, robot_id: str, source: str | Source, *, agent_conf: 
     enc = zenoh.Encoding(bus.MSGPACK)
     with src, bus.open_session(session_config(conf, connect)) as session:
         token = session.liveliness().declare_token(keys.robot_alive(conf.site, robot_id))
+        attach = getattr(src, "attach", None)  # a bus source (ros2:) subscribes on the agent's own session
+        if attach is not None:
+            attach(session, stop)
         pose_pub = session.declare_publisher(
             keys.pose(conf.site, robot_id), encoding=enc, congestion_control=cc[aconf["pose_congestion"]],
             reliability=zenoh.Reliability.RELIABLE)
@@ -186,11 +191,21 @@ def main(conf: FleetConfig, robot_id: str, source: str | Source, *, agent_conf: 
 
 
 def _wait_subscribers(pubs: list[Any], timeout: float, stop: Any) -> None:
-    """Wait until anyone subscribes to one of the robot's keys (or the timeout): a detector or recorder."""
+    """Wait until anyone subscribes to one of the robot's keys (or the timeout): a detector or recorder.
+
+    Once one key has a subscriber, the others get up to 0.5 s more: a subscription to the whole robot
+    reaches each publisher separately, and a frame put before its publisher knows is not sent.
+    """
     end = time.monotonic() + timeout
+    grace_end: float | None = None
     while timeout > 0 and time.monotonic() < end and not stop.is_set():
-        if any(p.matching_status.matching for p in pubs):
+        matched = [p.matching_status.matching for p in pubs]
+        if all(matched):
             return
+        if any(matched):
+            grace_end = grace_end if grace_end is not None else time.monotonic() + 0.5
+            if time.monotonic() >= grace_end:
+                return
         stop.wait(0.05)
     if timeout > 0 and not stop.is_set():
         log.warning("no subscriber after %.1f s; publishing anyway", timeout)
@@ -227,7 +242,7 @@ def _publish(src: Source, robot: RobotConf, aconf: dict[str, Any], pose_pub: Any
             delay = mono0 + t / scale - time.monotonic()
             if delay > 0 and stop.wait(delay):
                 return
-            if delay < -1.0 and not lagging:  # the source (e.g. a slow renderer) cannot keep up
+            if delay < -1.0 and not lagging and math.isfinite(scale):  # the source (a renderer) cannot keep up
                 log.warning("agent %s: source %s is %.1f s behind real time x%g; stamps keep the source's "
                             "timing", robot_id, src.spec, -delay, scale)
             lagging = delay < -1.0
@@ -277,7 +292,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", required=True, help="robot id (as in fleet.toml)")
     parser.add_argument("--source", required=True,
                         help="sim:SITE[:seed=N][:kind=reference|query] | folder:RUN_DIR | camera:INDEX|URL"
-                             "[:poses=TUM] | mcap:FILE")
+                             "[:poses=TUM] | mcap:FILE | rosbag:BAG | ros2:IMAGE_TOPIC (with --pose-topic)")
     parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
     parser.add_argument("--rate-scale", type=float, default=None, help="play the source X times real time")
     parser.add_argument("--loop", action="store_true", help="restart the source at its end")
@@ -290,12 +305,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     parser.add_argument("--wait-subscribers", type=float, default=None, metavar="S",
                         help="wait up to S seconds for a subscriber before publishing")
+    from agents.rosbag import add_arguments
+
+    add_arguments(parser)
+    parser.add_argument("--ros-domain", dest="domain", default=None,
+                        help="ROS_DOMAIN_ID of a ros2: source (default: $ROS_DOMAIN_ID or 0)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from agents.rosbag import args_options, with_options
     from fleet import config, procs
 
     conf = config.load(args.config)
+    source, bag_options = args.source, args_options(args)
+    if bag_options and not source.startswith(("rosbag:", "ros2:")):
+        print(f"fleetwatch agent: --{next(iter(bag_options)).replace('_', '-')} applies to rosbag: and ros2: "
+              f"sources, not {source!r}", file=sys.stderr)
+        return 2
+    if source.startswith("ros2:") and "image_topic" in bag_options:
+        print("fleetwatch agent: a ros2: source names its image topic itself (ros2:/front/image_raw)", file=sys.stderr)
+        return 2
     user = {k: v for k, v in {
         "rate_scale": args.rate_scale, "encoding": args.encoding, "jpeg_quality": args.jpeg_quality,
         "frame_congestion": args.frame_congestion, "wait_subscribers_s": args.wait_subscribers,
@@ -303,8 +332,8 @@ def run(args: argparse.Namespace) -> int:
     }.items() if v is not None}
     try:
         with procs.stop_on_signals() as stop:
-            main(conf, args.robot, args.source, agent_conf=user, connect=args.connect, duration=args.duration,
-                 stop_event=stop)
+            main(conf, args.robot, with_options(source, bag_options), agent_conf=user, connect=args.connect,
+                 duration=args.duration, stop_event=stop)
     except SourceError as e:
         print(f"fleetwatch agent: {e}", file=sys.stderr)
         return 2

@@ -2,6 +2,7 @@
 
     fleetwatch store record --robot r1 --out runs/r1_clean.mcap [--duration S]
     fleetwatch store export --site office --seed 1 --robot r1 --out runs/r1_clean.mcap [--kind reference]
+    fleetwatch store import BAG --robot r1 --out runs/r1_clean.mcap   (a ROS bag, ``store/rosbag_run.py``)
     fleetwatch store serve  (the reference store service, ``store/serve.py``)
 """
 
@@ -55,10 +56,13 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nuisances", default=None, help="none | mild | hard (default: per kind)")
     p.add_argument("--robot", required=True, help="robot id whose cameras (fleet.toml) render the run")
     p.add_argument("--kind", choices=("reference", "query"), default="reference")
-    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.add_argument("--out", required=True, help="MCAP file to write (a ROS 2 bag directory with --format ros2-*)")
     p.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
     p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg")
     p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
+    p.add_argument("--format", choices=("mcap", "ros2-mcap", "ros2-sqlite3"), default="mcap",
+                   help="a fleetwatch run file (default), or a ROS 2 bag in mcap or sqlite3 storage "
+                        "(agents/rosbag_write.py: the layout a ROS robot logs)")
 
 
 def _run_export(args: argparse.Namespace) -> int:
@@ -68,6 +72,19 @@ def _run_export(args: argparse.Namespace) -> int:
 
     conf = config.load(args.config)
     robot = conf.robot(args.robot)
+    if args.format != "mcap":
+        from agents.rosbag_write import write_sim_bag
+
+        try:
+            c = write_sim_bag(args.out, args.site, args.seed, robot.cameras, args.kind, run_seed=args.run_seed,
+                              sim_path=args.path, n_frames=args.frames, pose_rate_hz=robot.pose_rate_hz,
+                              nuisances=args.nuisances, storage=args.format.removeprefix("ros2-"),
+                              encoding=args.encoding)
+        except (SourceError, FileExistsError) as e:
+            print(f"fleetwatch store export: {e}", file=sys.stderr)
+            return 2
+        print(f"{args.out}: {c['frames']} frames, {c['poses']} poses (ROS 2 bag, {args.format.removeprefix('ros2-')})")
+        return 0
     try:
         counts = write_sim_run(args.out, args.site, args.seed, args.robot, robot.cameras, args.kind,
                                run_seed=args.run_seed, sim_path=args.path, n_frames=args.frames,
@@ -88,6 +105,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("export", help="write a simulated run straight to MCAP (no bus)")
     _configure_export(p)
     p.set_defaults(_store_run=_run_export)
+    from store import rosbag_run
+
+    p = sub.add_parser("import", help="convert a ROS 1 / ROS 2 bag into a clean run (MCAP) for the store")
+    rosbag_run.configure_import(p)
+    p.set_defaults(_store_run=rosbag_run.run_import)
     try:
         serve = importlib.import_module("store.serve")
     except ModuleNotFoundError as e:
@@ -102,6 +124,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     fn = getattr(args, "_store_run", None)
     if fn is None:
-        print("fleetwatch store: choose an action: record, export, serve", file=sys.stderr)
+        print("fleetwatch store: choose an action: record, export, import, serve", file=sys.stderr)
         return 2
     return int(fn(args) or 0)
