@@ -67,7 +67,7 @@ def row(name: str, preset: str, r: dict[str, Any], wall: float) -> dict[str, Any
 def table(rows: list[dict[str, Any]], command: str) -> str:
     lines = [f"`{command}`", "",
              "| dataset | preset | Δ | frames | P | R | F1 | frame acc. | false alarms / change-free frame | "
-             "regions / frame | cannot compare | compare ms / frame |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "regions / frame | cannot compare | compare ms / frame |", "|---" * 12 + "|"]
     for x in rows:
         ms = "–" if x["ms"] is None else f"{x['ms']:.0f}"
         lines.append(f"| {x['dataset']} | {x['preset']} | {x['delta']:.2f} | {x['frames']} | {fmt(x['P'])} | "

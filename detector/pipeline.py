@@ -1,53 +1,30 @@
-"""Compare a query frame with its reference: matches → overlap → segments → anomalous regions.
+"""Compare a query frame with its reference: the recipe of steps, one module per stage.
 
-The paper's method (preset ``paper``): match keypoints with threshold Δ; the overlap is the box of the
-matched query points; segment the query; an instance is anomalous when its unmatched keypoints outnumber
-its matched ones by ``margin`` (``segment`` regions, their points removed); the leftover unmatched query
-points in the overlap are clustered with DBSCAN (minPts 5, eps from the k-distance knee) → ``cluster``
-regions.
+Three methods (``conf["method"]``, chosen by the presets):
 
-Our default (preset ``default``) keeps that skeleton and fixes what failed on real robot data (NOTES.md):
-- geometric overlap: a MAGSAC homography fitted to the matches above Δ; then every mutual candidate (any
-  Δ) that lands where H says counts as matched ("guided"), so a strict self-calibrated Δ does not turn
-  true matches into unmatched evidence, and wrong matches count as unmatched;
-- a dense, lighting-normalised photometric comparison of the query with the reference warped by H:
-  texture (zero-mean NCC with a noise floor: gain and offset cancel) and colour (chromaticity after a
-  per-channel gain/offset fit: exposure, white balance and shadows cancel), minimised over ±1 px shifts;
-- candidate regions are the connected components of that change map holding ≥ ``min_points``
-  unmatched keypoints, so every region is object-sized by construction (no eps chaining along texture);
-  each must stay changed when the reference may shift ±3 px per pixel (parallax of furniture one
-  homography cannot register, repetitive texture); components larger than ``max_region_frac`` of the
-  overlap (a failed registration, not an object) are split into the DBSCAN clusters of their points;
-- the symmetric pass for removed objects: unmatched *reference* points mapped through H count as
-  support too, and a changed component whose reference side stands out from its surroundings (colour
-  histograms) while the query side does not is ``missing``;
-- the nested pass: one changed component often holds two objects — a new one standing where a removed
-  one was (replaced, moved onto), or a removed one behind an added one. After the component's own kind
-  is decided, the *other* side's image (reference for an added region, query for a missing one) is
-  searched for pixels whose colour is ≥ ``nested_ratio`` × likelier inside the component than in the
-  ring around it (the background, the same in both images); each such blob with ≥ ``nested_min_points``
-  unmatched keypoints of that side, a box ≥ ``nested_min_frac`` of the component's and not a duplicate
-  (IoU ≤ ``nested_iou``) is a region of its own; a removed blob must also lie ≥ ``nested_outside``
-  outside the new object's own foreign pixels (background the new object merely hides lies inside
-  it). The ring is wide (``nested_ring``, 50 full-res px) so that hidden or revealed background is
-  rarely "foreign" (the 7 px ring of ``_added_or_missing``: 7 instead of 4 false positives on 24
-  single-object generated pairs). Splitting the component's *own* side as well (``nested_same``)
-  fragmented single multi-coloured objects into false positives (sim office dev set, SIFT: F1 .597 →
-  .55), so it is off. Measured with this and the sliver rule below (xfeat-lighterglue, 30 frames
-  each, dev sets that are not the benchmark: ``fleetwatch sim export --site S --seed N --queries 1
-  --frames 60|40 --nuisances mild``): F1 warehouse seed 12 .472 → .595, office seed 11 .667 → .697,
-  plant seed 13 .765 → .800 (recall .342/.543/.645 → .495/.674/.744), no false alarm on change-free
-  frames; generated "replaced" pairs (``detector.synth``, SIFT, 12 pairs) one-to-one hits 12 → 19 of
-  24, at 3 false positives on 24 single added/removed pairs (none before). Sim benchmark (office seed
-  1, 2 queries, 40 frames): F1 .562 → .584 with xfeat-lighterglue (P .829 → .702, R .425 → .500),
-  .571 → .600 with SIFT (P .872 → .780, R .425 → .487). The price is precision: some blobs duplicate
-  an object that is already paired, or are background a removed object revealed;
-- a changed component spanning ≥ 90 % of the frame's height and ≥ ``max_sliver`` × taller than wide is
-  dropped: a wall corner or door frame seen with parallax (dev sets: 3 fewer false positives, 1 fewer
-  hit; no change on the benchmark);
-- no segmenter by default: on generated pairs the class-agnostic segments fragment objects and every
-  fragment passing the rule became a false positive (see ``detector.segment``); a segmenter can be
-  set, and its instances must then pass the same photometric check.
+- ``parallax`` (preset ``default``), built for real revisits (furniture at several depths, real lighting):
+  1. match keypoints (``detector.features`` backends), Δ self-calibrated (``detector.calibrate``) decides
+     which matches are reliable enough to fit the geometry;
+  2. **register** (``detector.registration``): MAGSAC homography, the static matches at any depth (epipolar
+     or homography consistent: the paper's "matched" points), and a per-cell parallax correction chosen among
+     the nearby matches' residuals by the backend's dense descriptors;
+  3. **change evidence** (``detector.evidence``): the lighting-robust photometric change map of the query
+     against the reference resampled by that registration; the dense-descriptor evidence of each cell;
+  4. **regions** (``detector.regions``): watershed proposals on the change map, each verified by the
+     paper's unmatched-vs-matched keypoint rule on the side that changed (which also decides ``cluster`` =
+     added vs ``missing``), the mean change, a two-way "is it anywhere nearby in the other image" NCC test
+     and the descriptor evidence; one region per object.
+  Δ still decides what "matched" means for fitting the geometry; the region rule counts static matches
+  of any confidence (a strict Δ would otherwise turn true matches into unmatched evidence).
+- ``homography`` (preset ``homography``): the first default, kept to measure against — one homography,
+  guided matches, a thresholded photometric change map split into components, a symmetric pass for
+  removed objects and a nested-object pass (``_change_regions`` and the helpers after it).
+- ``paper`` (preset ``paper``): the paper's method — bbox overlap, the instance rule on segments, DBSCAN of
+  the leftover unmatched points; no geometric or photometric check.
+
+What was measured for each choice, and the history of the numbers, is in BENCHMARKS.md (scripts:
+``benchmarks/real_benchmark.py`` for real revisits and change-free real pairs with parallax,
+``benchmarks/sim_benchmark.py`` for the simulator).
 
 Resolution: a reference of another size (another camera) is rescaled to the query's size before
 extraction (its cached features are rescaled likewise), and a log line says so. Aspect ratios that
@@ -97,11 +74,9 @@ DEFAULT_CONF: dict[str, Any] = {
     "min_inliers": 10,  # geometric overlap: fewer inliers → cannot_compare
     "min_overlap": 0.05,  # overlap below this share of the query → cannot_compare
     "max_region_frac": 0.35,  # a region larger than this share of the overlap is split or dropped
-    # parallax method (registration.py): k nearest static matches' residuals within radius px, and points along
-    # the epipolar line within ±reach px (0 = off), as each cell's counterpart hypotheses
-    # flow_px: residual alignment by dense flow up to this many px where forward-backward consistent within
-    # flow_fb px (0 = off)
-    "registration": {"k": 8, "radius": 96.0, "reach": 48.0, "flow_px": 24.0, "flow_fb": 2.0},
+    # parallax method (registration.py): the k nearest static matches' residuals (within radius px) as each
+    # cell's counterpart hypotheses; the chosen offsets median-filtered over smooth × smooth cells (1, 3 or 5)
+    "registration": {"k": 8, "radius": 96.0, "smooth": 5},
     "regions": dict(REGIONS_CONF),  # parallax method: proposals and their verification (regions.py)
     "photometric": {
         "enabled": True,  # dense comparison with the warped reference (needs a homography)
@@ -196,9 +171,9 @@ def _check_conf(c: dict[str, Any]) -> None:
     need(c["method"] != "parallax" or c["overlap"] == "geometric", "overlap", "'geometric' for method 'parallax'")
     rg = c["registration"]
     if not (isinstance(rg["k"], int) and rg["k"] >= 0 and num(rg["radius"]) and rg["radius"] > 0
-            and num(rg["reach"]) and rg["reach"] >= 0 and num(rg["flow_px"]) and rg["flow_px"] >= 0
-            and num(rg["flow_fb"]) and rg["flow_fb"] > 0):
-        raise ConfigError(f"pipeline: registration.k must be an integer ≥ 0, radius > 0, reach ≥ 0; got {rg!r}")
+            and rg["smooth"] in (1, 3, 5)):
+        raise ConfigError(f"pipeline: registration needs k an integer ≥ 0, radius > 0 and smooth 1, 3 or 5; "
+                          f"got {rg!r}")
     for k, v in c["regions"].items():
         if not num(v) or v < 0 or not np.isfinite(v):
             raise ConfigError(f"pipeline: regions.{k} must be a finite number ≥ 0, got {v!r}")
@@ -543,7 +518,7 @@ class Pipeline:
         t = time.perf_counter()
         reg = register(rf, qf, all_matches if all_matches is not None else matches, matches, ov.homography,
                        q_dense, r_dense, float(c["ransac_px"]), int(c["registration"]["k"]),
-                       float(c["registration"]["radius"]), float(c["registration"]["reach"]))
+                       float(c["registration"]["radius"]), int(c["registration"]["smooth"]))
         timings["register"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         p = c["photometric"]
@@ -552,12 +527,6 @@ class Pipeline:
         hs, ws = mapping.shape[:2]
         q_small = cv2.resize(query, (ws, hs), interpolation=cv2.INTER_AREA)
         warped, inside = warp_reference(ref, mapping, scale)
-        if c["registration"]["flow_px"] > 0:
-            from detector.registration import refine_with_flow
-
-            mapping, _ = refine_with_flow(q_small, warped, mapping, float(c["registration"]["flow_px"]) * scale,
-                                          float(c["registration"]["flow_fb"]) * scale)
-            warped, inside = warp_reference(ref, mapping, scale)
         inside &= cv2.resize(ov.mask.astype(np.uint8), (ws, hs), interpolation=cv2.INTER_NEAREST) > 0
         change, valid = photometric(q_small, warped, inside, p)
         trace.change = cv2.resize(change, (qw, qh), interpolation=cv2.INTER_LINEAR)

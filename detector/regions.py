@@ -1,34 +1,39 @@
-"""Object-level regions: propose generously on the change map, keep what every cue agrees is a change.
+"""Object-level regions: propose generously on the change map, keep what the cues agree is a change.
 
-Why not threshold-and-connect: on real revisits the change map of several objects side by side and of the
-background between them joins into one frame-sized component, and cutting it by area loses the objects
-(on the real dev set only 31–40 % of the objects had a thresholded component at IoU ≥ 0.3, though 97 % were
+Why not threshold-and-connect: on real revisits the change map of several objects side by side and of
+the background between them joins into frame-sized components, and cutting them by area loses the objects
+(real dev set: only 31–40 % of the objects had a thresholded component at IoU ≥ 0.3, though 97 % were
 touched by one). So:
 
 1. **Proposals** (``propose``), at two levels: the connected components of the change map above ``low``
-   (holes filled: a flat object changes along its outline), and, inside them, the watershed of the smoothed change map from its h-maxima (peaks at least
-   ``prominence`` above their surroundings), inside the pixels above ``low``. Each basin is one peak's
-   region, so neighbouring objects separate at the saddle between them; 70–85 % of the objects had a
-   proposal at IoU ≥ 0.3, at 20–40 proposals per frame.
+   (holes filled: a flat object changes along its outline only), and inside them the watershed basins of
+   the smoothed map grown from its h-maxima (peaks at least ``prominence`` above their surroundings).
+   Each basin is one peak's region, so neighbouring objects part at the saddle between them (70–85 % of
+   the dev set's objects had a basin at IoU ≥ 0.3, at 20–40 proposals per frame).
 2. **Verification** (``verify``): a proposal is a change only when
    - the paper's rule holds at region level on the side that holds the foreign thing: its unmatched
      keypoints number at least ``min_unmatched`` and outnumber its matched ones by ``margin`` ("matched" =
-     a static match at any depth, ``detector.registration``). Added: the query's keypoints in the box;
-     missing: the reference's keypoints mapped into the box. The side with more unmatched points is the
-     kind, so an added object is never reported as missing (the first default decided it from colour
-     histograms and confused them);
+     a static match at any depth, ``detector.registration``), counting the query's keypoints in the box or
+     the reference's mapped into it, whichever side has more unmatched ones (an added object also hides
+     reference points, a removed one reveals query points, so the counts do not tell the kind);
    - the mean photometric change inside is at least ``min_change``;
-   - the content has no counterpart nearby in the other image: the best normalised cross-correlation of
-     the box's patch within ±``search`` px of the other (registered) image, taken both ways, stays below
-     ``max_ncc`` (a patch that only moved — parallax the registration missed, a repeated texture — finds
-     itself; flat against flat counts as the same);
-   - where the backend has a dense descriptor map, its evidence peaks at ≥ ``min_descriptor`` in the box.
-   Measured on the dev set + TUM pairs, each cue alone separates true from false proposals with AUC
-   0.65–0.90 (unmatched share 0.89, keypoint count 0.90, mean change 0.80, descriptor 0.76, NCC 0.65);
-   requiring all of them is what brought the false regions down (``benchmarks/real_benchmark.py``).
-3. **One region per object** (``select``, ``suppress``): a component that passed stands for one object unless
-   two or more of its basins passed on their own (several objects side by side); of the remaining proposals that overlap by more than ``nms_overlap`` of the
-   smaller box, the most changed one stays.
+   - its content has no counterpart nearby in the other image: the best normalised cross-correlation of
+     the box's patch within ±``search`` px of the other (registered) image, taken both ways, stays at or
+     below ``max_ncc`` (a patch that only moved — parallax the registration missed, a repeated texture —
+     finds itself; flat against flat counts as the same). The direction that fails decides the kind: the
+     query's content absent from the reference is ``cluster`` (added), the reference's absent from the
+     query ``missing``;
+   - where the backend has a dense descriptor map, its evidence peaks at ≥ ``min_descriptor`` in the box;
+   the keypoint rule always, and ``votes`` of the other (soft) cues must hold.
+   On the real dev set + TUM pairs each cue alone separates true from false proposals with AUC 0.65–0.90
+   (unmatched share 0.89, keypoint count 0.90, mean change 0.80, descriptor 0.76, NCC 0.65); requiring
+   all of them is what brings the false regions down. The thresholds are absolute and were chosen on real
+   imagery: on the simulator the same cues sit elsewhere (median descriptor evidence of true proposals
+   0.37 in the office site, 0.79 in the warehouse), which is why the default preset scores lower there
+   (BENCHMARKS.md).
+3. **One region per object** (``select``, ``suppress``): a component that passed stands for one object
+   unless two or more of its basins passed on their own (several objects side by side); of the rest, a
+   proposal overlapping a more changed one by more than ``nms_overlap`` of the smaller box goes.
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "max_ncc": 0.6,  # best NCC of the box's content within ±search px of the other image, both ways
     "search": 32,  # px (full resolution) searched for the content's counterpart
     "min_descriptor": 0.6,  # peak dense-descriptor evidence in the box (when the backend has a dense map)
+    "votes": 3,  # of the available soft cues (change, NCC, descriptor) this many must pass (all when fewer)
     "nms_overlap": 0.3,  # share of the smaller box two regions may overlap before one is dropped
 }
 
@@ -144,26 +150,33 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         iq, ir = _in_box(q_kp, full), _in_box(r_kp, full)
         uq, mq = int((iq & ~q_matched).sum()), int((iq & q_matched).sum())
         ur, mr = int((ir & ~r_matched).sum()), int((ir & r_matched).sum())
-        if uq >= ur:
-            p.kind, p.n_unmatched, p.n_matched = "cluster", uq, mq
-        else:
-            p.kind, p.n_unmatched, p.n_matched = "missing", ur, mr
-        fails = []
+        # the keypoint rule counts the side with more unmatched points (an added object hides reference
+        # points too, a removed one reveals query points); the kind is decided by the two-way NCC below
+        p.kind = "cluster"
+        p.n_unmatched, p.n_matched = (uq, mq) if uq >= ur else (ur, mr)
+        fails, soft = [], []
         if p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]:
             fails.append(f"keypoints: {p.n_unmatched} unmatched, {p.n_matched} matched")
         if p.change < c["min_change"]:
-            fails.append(f"mean change {p.change:.2f}")
-        p.ncc = min(best_ncc(q_grey, r_grey, p.box, search), best_ncc(r_grey, q_grey, p.box, search))
+            soft.append(f"mean change {p.change:.2f}")
+        a, b = best_ncc(q_grey, r_grey, p.box, search), best_ncc(r_grey, q_grey, p.box, search)
+        p.ncc = min(a, b)
+        if a > b:  # the query's content is found in the reference, not the other way: something was removed
+            p.kind = "missing"
         if p.ncc > c["max_ncc"]:
-            fails.append(f"found nearby in the other image (NCC {p.ncc:.2f})")
+            soft.append(f"found nearby in the other image (NCC {p.ncc:.2f})")
+        n_cues = 2
         if cell_evidence is not None:
             sx, sy = cell_scale  # full px → cells
             x0, y0, x1, y1 = full
             cells = cell_evidence[int(y0 * sy):max(int(y0 * sy) + 1, int(np.ceil(y1 * sy))),
                                   int(x0 * sx):max(int(x0 * sx) + 1, int(np.ceil(x1 * sx)))]
             p.descriptor = float(cells.max()) if cells.size else 0.0
+            n_cues = 3
             if p.descriptor < c["min_descriptor"]:
-                fails.append(f"descriptor evidence {p.descriptor:.2f}")
+                soft.append(f"descriptor evidence {p.descriptor:.2f}")
+        if n_cues - len(soft) < min(int(c["votes"]), n_cues):
+            fails += soft
         p.why = "; ".join(fails)
     return props
 

@@ -15,16 +15,18 @@ How (``register``):
    counterpart in the reference are H⁻¹ of the cell and H⁻¹ corrected by the residual (ref − H⁻¹(query))
    of each of the ``k`` nearest static matches (within ``radius`` px). The hypothesis whose reference
    descriptor (the backend's dense map, e.g. XFeat's) agrees best with the query cell is kept, and the
-   offsets are median-filtered over 3×3 cells. A surface at another depth takes the residual of the matches
+   offsets are median-filtered over 5×5 cells (an object a few cells wide has no counterpart of its own
+   to choose, so it takes its surroundings' offset). A surface at another depth takes the residual of the matches
    on it; a **new object cannot be explained away**: it has no matches of its own, every hypothesis its
    cells get comes from the background around it, and the background is not what the query shows there.
 
-Measured on the real dev set + TUM pairs (``benchmarks/real_benchmark.py``; research notes in
-BENCHMARKS.md): cell-level separability of object vs background descriptor evidence, AUC 0.914 with H
-alone (±1 cell search) → 0.945 with the match hypotheses; background cells above the 3 %-FPR threshold on
-the TUM parallax pairs 3.0 % → 1.8 %. Dense optical flow (OpenCV DIS, forward–backward checked) was also
-tried: on low-texture walls and floors it produced unconstrained displacements (> 30 px) and on large view
-changes it warped the reference wrongly, so it is not used.
+Measured (BENCHMARKS.md, "Detection on real imagery"): cell-level separability of object vs background
+descriptor evidence on the real dev set + TUM pairs, AUC 0.914 with H alone (±1 cell search) → 0.945 with
+the match hypotheses (background cells above the 3 %-FPR threshold on the TUM parallax pairs: 3.0 % →
+1.8 %). Tried and not kept: hypotheses along each cell's epipolar line (±48 px): TUM false regions 0.93 →
+0.16 per pair but half the real objects explained away (dev recall 0.25 → 0.13); dense optical flow
+(OpenCV DIS, forward–backward checked) as a residual alignment: unconstrained displacements on low-texture
+floors and walls, no gain (dev F1 0.333 → 0.314).
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ class Registration:
     fundamental: np.ndarray | None  # 3×3 (x_q^T F x_r = 0), None when it could not be fitted
     static: Matches  # mutual candidates consistent with F or H: the scene that is still there
     cell_offsets: np.ndarray  # [h x w x 2] correction (reference px) added to H⁻¹(cell centre)
-    cell_evidence: np.ndarray | None  # [h x w] 1 − best descriptor cosine per query cell (None: no dense map)
+    cell_evidence: np.ndarray | None  # [h x w] 1 − descriptor cosine at the registered position (None: no map)
     cell_valid: np.ndarray  # [h x w] bool: the cell's H⁻¹ lies inside the reference
     grid_size: tuple[int, int]  # (w, h) px of the image the cell grid was laid on (query)
 
@@ -124,24 +126,9 @@ def static_matches(rf: Features, qf: Features, all_matches: Matches, fit: Matche
     return all_matches.subset(ok), fmat
 
 
-def epipolar_samples(fmat: np.ndarray, pts_q: np.ndarray, base_r: np.ndarray, reach: float, step: float
-                     ) -> np.ndarray:
-    """[N x S x 2] reference points along each query point's epipolar line (Fᵀ x_q), within ±``reach`` px of
-    the foot of the perpendicular from its homography position ``base_r``: where a point at another depth
-    than H's plane must be."""
-    lines = (fmat.T @ np.c_[pts_q, np.ones(len(pts_q))].T).T  # a x + b y + c = 0 in the reference
-    n = np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)
-    a, b, c = lines[:, 0] / n, lines[:, 1] / n, lines[:, 2] / n
-    d = a * base_r[:, 0] + b * base_r[:, 1] + c  # signed distance of the H position from the line
-    foot = base_r - d[:, None] * np.stack([a, b], 1)
-    direction = np.stack([b, -a], 1)
-    t = np.arange(-reach, reach + 1e-9, step)
-    return foot[:, None, :] + t[None, :, None] * direction[:, None, :]
-
-
 def register(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hmat: np.ndarray,
              q_dense: DenseMap | None, r_dense: DenseMap | None, px: float = 3.0, k: int = 8,
-             radius: float = 96.0, reach: float = 0.0, min_off_plane: int = 8) -> Registration:
+             radius: float = 96.0, smooth: int = 5) -> Registration:
     """H + static matches + per-cell corrections (see the module docstring)."""
     static, fmat = static_matches(rf, qf, all_matches, fit, hmat, px)
     if len(static) < 8:
@@ -174,45 +161,24 @@ def register(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hma
             o[dist[:, j] > radius] = 0.0
             hyps.append(base + o)
     cand = np.stack(hyps, 1)  # [N, K+1, 2] reference px
-    if reach > 0 and fmat is not None:
-        # epipolar hypotheses only when F is determined by points off H's plane (a planar scene leaves F free)
-        r = rf.keypoints[static.ref].astype(np.float64)
-        q = qf.keypoints[static.query].astype(np.float64)
-        off_plane = np.linalg.norm(cv2.perspectiveTransform(r.reshape(-1, 1, 2), hmat).reshape(-1, 2) - q, axis=1) > px
-        if int(off_plane.sum()) >= min_off_plane:
-            cand = np.concatenate([cand, epipolar_samples(fmat, flat, base, reach, CELL / 2)], 1)
     rs = np.array([r_dense.size[0] / rw, r_dense.size[1] / rh])
     desc, inside = sample_dense(r_dense, cand * rs)  # [C, N, K+1]
     sim = np.einsum("cn,cnk->nk", q_dense.feats.reshape(q_dense.feats.shape[0], -1), desc)
     sim[~inside] = -1.0
     best = sim.argmax(1)
     chosen = cand[np.arange(len(flat)), best] - base
-    offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(chosen[:, i].reshape(gh, gw).astype(np.float32)), 3)
-                        for i in range(2)], -1)
+    # The offset field is piecewise smooth: a cell takes the median of its neighbourhood's choices, so an
+    # object a few cells wide gets its surroundings' offset (it has no counterpart of its own to choose) and
+    # a lone cell that found a look-alike along its epipolar line falls back in line.
+    offsets = chosen.reshape(gh, gw, 2).astype(np.float32)
+    if smooth > 1:  # OpenCV's float median takes 3 or 5
+        offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(offsets[..., i]), int(smooth)) for i in range(2)], -1)
+    # descriptor evidence at the registered position (±half a cell), not the best of all hypotheses
+    at = base + offsets.reshape(-1, 2)
+    jitter = np.array([(dx, dy) for dy in (-CELL / 2, 0, CELL / 2) for dx in (-CELL / 2, 0, CELL / 2)])
+    desc, inside = sample_dense(r_dense, (at[:, None, :] + jitter[None]) * rs)
+    sim = np.einsum("cn,cnk->nk", q_dense.feats.reshape(q_dense.feats.shape[0], -1), desc)
+    sim[~inside] = -1.0
     evidence = (1.0 - sim.max(1)).reshape(gh, gw).astype(np.float32)
     return Registration(hmat, fmat, static, offsets, evidence, valid, grid)
 
-
-def refine_with_flow(query_small: np.ndarray, warped: np.ndarray, mapping: np.ndarray, max_px: float,
-                     fb_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Residual alignment of the registered pair by dense optical flow (OpenCV DIS), where it is trustworthy.
-
-    Flow from the query to the warped reference, and back, on contrast-normalised grey (CLAHE: exposure
-    changes do not move edges). A pixel takes the flow's correction only where the forward–backward error is
-    below ``fb_px`` and the correction below ``max_px`` (working px): surfaces the match hypotheses missed
-    (low-texture furniture with no matches of its own) snap into place, while an object with no counterpart
-    in the reference (occlusion: flow there is inconsistent) keeps the registration's mapping. Returns the
-    refined mapping and the mask of pixels that took the flow."""
-    clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
-    a = clahe.apply(cv2.cvtColor(query_small, cv2.COLOR_BGR2GRAY))
-    b = clahe.apply(cv2.cvtColor(warped, cv2.COLOR_BGR2GRAY))
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    fwd = dis.calc(a, b, None)
-    bwd = dis.calc(b, a, None)
-    h, w = a.shape
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    mx, my = xs + fwd[..., 0], ys + fwd[..., 1]
-    back = cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3))
-    ok = (np.linalg.norm(fwd + back, axis=2) < fb_px) & (np.linalg.norm(fwd, axis=2) < max_px)
-    moved = cv2.remap(mapping, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.where(ok[..., None], moved, mapping).astype(np.float32), ok

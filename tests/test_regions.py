@@ -1,0 +1,112 @@
+"""The default method's stages on their own: static matches at any depth, region proposals at two levels,
+one region per object, the two-way "is it anywhere nearby" test and the configuration checks."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from detector.features import Features, Matches
+from detector.pipeline import Pipeline
+from detector.regions import DEFAULT_CONF, best_ncc, propose, select, suppress
+from detector.registration import register, static_matches
+from fleet.conf import ConfigError
+
+
+def _feats(pts: np.ndarray, size=(640, 480)) -> Features:
+    n = len(pts)
+    return Features(pts.astype(np.float32), np.ones(n, np.float32), np.zeros((n, 4), np.float32), size, "sift")
+
+
+def _two_planes(n=120, seed=0):
+    """A camera moved sideways in front of a wall (depth 4 m) and a table (depth 1.5 m): the wall's
+    points shift by 50 px, the table's by 133 px — one homography cannot hold both."""
+    rng = np.random.default_rng(seed)
+    f, b = 500.0, 0.4
+    wall = np.c_[rng.uniform(0, 640, n), rng.uniform(0, 240, n)]
+    table = np.c_[rng.uniform(150, 640, n // 2), rng.uniform(300, 480, n // 2)]
+    ref = np.r_[wall, table]
+    query = np.r_[wall - [f * b / 4.0, 0], table - [f * b / 1.5, 0]]
+    return ref, query, n
+
+
+def test_points_at_another_depth_are_static_matches_and_outliers_are_not():
+    ref, query, n = _two_planes()
+    rng = np.random.default_rng(1)
+    bad_q = rng.uniform(0, 640, (20, 2)) * [1, 0.75]
+    rf, qf = _feats(np.r_[ref, ref[:20]]), _feats(np.r_[query, bad_q])
+    m = len(ref) + 20
+    all_m = Matches(np.arange(m), np.arange(m), np.ones(m, np.float32))
+    hmat, _ = cv2.findHomography(ref[:n], query[:n])  # the wall's plane
+    static, fmat = static_matches(rf, qf, all_m, all_m.subset(np.arange(m) < len(ref)), hmat, 3.0)
+    kept = set(static.query.tolist())
+    assert fmat is not None
+    assert all(i in kept for i in range(len(ref))), "a point on the table is evidence of nothing"
+    assert sum(i in kept for i in range(len(ref), m)) <= 2, "random matches are not the static scene"
+
+
+def test_register_without_a_dense_map_keeps_the_homography():
+    ref, query, n = _two_planes()
+    rf, qf = _feats(ref), _feats(query)
+    all_m = Matches(np.arange(len(ref)), np.arange(len(ref)), np.ones(len(ref), np.float32))
+    hmat, _ = cv2.findHomography(ref[:n], query[:n])
+    reg = register(rf, qf, all_m, all_m, hmat, None, None)
+    assert reg.cell_evidence is None and not reg.cell_offsets.any()
+    m = reg.mapping(0.5, (640, 480))
+    assert m.shape == (240, 320, 2)
+    # the mapping is H⁻¹ at working scale: the query pixel (100, 100) comes from the wall 50 px to its left
+    x, y = m[50, 50]
+    assert abs((x + 0.5) * 2 - 0.5 - (100.5 + 50 - 0.5)) < 1.5 and abs((y + 0.5) * 2 - 0.5 - 100.5 + 0.5) < 1.5
+
+
+def _blob(shape, cx, cy, r, v):
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    return v * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r))
+
+
+def test_two_objects_joined_by_background_change_are_two_proposals_under_one_component():
+    shape = (240, 320)
+    change = np.maximum(_blob(shape, 100, 120, 12, 0.95), _blob(shape, 160, 120, 12, 0.95))
+    change = np.maximum(change, np.where(np.abs(np.mgrid[0:240, 0:320][0] - 120) < 4, 0.5, 0) * (
+        (np.mgrid[0:240, 0:320][1] > 100) & (np.mgrid[0:240, 0:320][1] < 160)))  # a ridge between them
+    props = propose(change.astype(np.float32), np.ones(shape, bool), dict(DEFAULT_CONF), 0.5)
+    comps = [p for p in props if p.level == "component"]
+    basins = [p for p in props if p.level == "basin"]
+    assert len(comps) == 1 and len(basins) == 2
+    assert all(b.parent == props.index(comps[0]) for b in basins)
+    # both basins pass: two objects; only the component passes: one object
+    assert select(props) and {p.level for p in select(props)} == {"basin"}
+    for b in basins:
+        b.why = "failed"
+    assert [p.level for p in select(props)] == ["component"]
+
+
+def test_suppress_keeps_the_most_changed_of_overlapping_regions():
+    shape = (100, 100)
+    props = propose(_blob(shape, 50, 50, 8, 0.9).astype(np.float32), np.ones(shape, bool), dict(DEFAULT_CONF), 1.0)
+    dup = [type(props[0])(props[0].mask, props[0].box, props[0].change - 0.1)]
+    out = suppress(props + dup, 0.3)
+    assert len(out) == 1 and out[0].change == props[0].change
+
+
+def test_two_way_ncc_finds_moved_content_and_not_foreign_content():
+    rng = np.random.default_rng(0)
+    a = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 2)
+    b = np.roll(a, 10, axis=1)  # the same texture, 10 px to the right
+    box = (60, 40, 90, 70)
+    assert best_ncc(a, b, box, 16) > 0.95
+    c = b.copy()
+    c[30:80, 50:100] = cv2.GaussianBlur(rng.uniform(0, 255, (50, 50)).astype(np.float32), (0, 0), 2)
+    assert best_ncc(c, a, box, 16) < 0.6
+    flat = np.full((120, 160), 128, np.float32)
+    assert best_ncc(flat, flat + 1, box, 16) == 1.0
+
+
+@pytest.mark.parametrize("conf,key", [({"registration": {"smooth": 4}}, "smooth"),
+                                      ({"regions": {"max_ncc": -1}}, "max_ncc"),
+                                      ({"regions": {"nope": 1}}, "nope"),
+                                      ({"method": "magic"}, "method")])
+def test_bad_settings_are_refused_by_name(conf, key):
+    with pytest.raises(ConfigError, match=key):
+        Pipeline("default", conf, backend="sift")
