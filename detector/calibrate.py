@@ -63,12 +63,10 @@ def default_delta(backend: Backend | str) -> float:
     """The backend's documented default threshold, used when calibration cannot find a knee."""
     from detector.features import BACKENDS
 
-    if isinstance(backend, Backend):
-        return float(getattr(backend, "default_delta", 0.2))
-    table = {"xfeat-lighterglue": 0.1, "aliked-lightglue": 0.1, "disk-lightglue": 0.1, "superpoint-superglue": 0.2}
-    if backend not in BACKENDS:
-        raise CalibrationError(f"unknown backend {backend!r}")
-    return table.get(backend, 0.2)
+    name = backend.name if isinstance(backend, Backend) else backend
+    if name not in BACKENDS:
+        raise CalibrationError(f"unknown backend {name!r} (valid: {', '.join(BACKENDS)})")
+    return BACKENDS[name].default_delta
 
 
 def pair_scores(ref: Features, query: Features, matches, deltas: np.ndarray = DELTAS) -> np.ndarray:

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from detector.features import Backend, FeatureError, Features, Matches, as_gray
+from detector.features import BACKENDS, Backend, FeatureError, Features, Matches, as_gray
 from fleet.conf import ConfigError
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,6 @@ class _OpenCVBackend(Backend):
     norm: ClassVar[int] = cv2.NORM_L2
     descriptor_dim: ClassVar[int] = 128
     descriptor_dtype: ClassVar[type] = np.float32
-    default_delta: ClassVar[float] = 0.2  # ratio 0.8, Lowe's recommendation
 
     def __init__(self, conf: dict[str, Any] | None = None) -> None:
         super().__init__(conf)
@@ -118,7 +117,7 @@ class SIFT(_OpenCVBackend):
     name = "sift"
     default_conf: ClassVar[dict[str, Any]] = {
         "max_keypoints": 2000,  # keep the strongest N after detection (0 = all)
-        "resize": 0,  # longest side in px before detection (0 = native)
+        "resize": BACKENDS[name].input_size,  # longest side in px before detection (0 = native)
         "threads": 0,  # OpenCV threads (0 = library default); process-wide
         "contrast_threshold": 0.04,  # lower finds more keypoints in low-contrast scenes
         "edge_threshold": 10.0,  # higher keeps more edge-like keypoints
@@ -144,7 +143,7 @@ class ORB(_OpenCVBackend):
     descriptor_dtype = np.uint8
     default_conf: ClassVar[dict[str, Any]] = {
         "max_keypoints": 2000,
-        "resize": 0,
+        "resize": BACKENDS[name].input_size,
         "threads": 0,
         "fast_threshold": 20,  # lower finds more corners on blurry frames
         "n_levels": 8,
@@ -170,7 +169,7 @@ class AKAZE(_OpenCVBackend):
     descriptor_dtype = np.uint8
     default_conf: ClassVar[dict[str, Any]] = {
         "max_keypoints": 2000,
-        "resize": 0,
+        "resize": BACKENDS[name].input_size,
         "threads": 0,
         "threshold": 0.001,  # detector response threshold; lower finds more keypoints
     }

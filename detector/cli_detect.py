@@ -115,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(report.regions)} region(s); {report.n_matches} matches, {report.n_inliers} inliers, "
               f"Δ={report.delta:g}, backend {report.backend}, compare {report.timings_ms.get('compare', 0):.0f} ms")
         for r in report.regions:
-            print(f"  {r.kind:8s} bbox={r.bbox} score={r.score:.2f}" + (f" label={r.label}" if r.label else ""))
+            print(f"  {r.kind:8s} bbox={r.bbox} score={r.score:.2f} source={r.source}"
+                  + (f" label={r.label}" if r.label else ""))
     else:
         print(f"cannot compare: {report.reason}")
     if args.out:

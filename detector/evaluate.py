@@ -1,7 +1,7 @@
 """Score the pipeline on a dataset with ground truth: ``fleetwatch eval DATASET``.
 
 Runs mode works as a robot would: each query frame's reference is chosen *by camera pose* from the clean
-reference run (``store.index.KeyframeIndex``, the paper's distance d and angle o limits), and Δ is
+reference run (``fleet.index.KeyframeIndex``, the paper's distance d and angle o limits), and Δ is
 self-calibrated from the reference run's own consecutive frames (the paper's shifted pairs) — no ground
 truth tunes anything. Pairs mode scores the given pairs. The output directory holds ``report.md`` (every
 metric's definition beside its value, the trivial full-frame predictor's score, timings, memory, what
@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 from detector.metrics import DEFINITIONS, FrameScore, score_frame, summarize
-from detector.report import reason_class
 from fleet.conf import merge_conf
 from fleet.dataset import Dataset, DatasetError, GroundTruth, Problem, Run, load_dataset
+from fleet.report import reason_class
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +93,7 @@ class _LRU:
 
 def _reference_index(ref: Run, max_gap: float) -> tuple[Any, list[int], list[Problem]]:
     """KeyframeIndex over the reference frames that have an image and a pose."""
-    from store.index import KeyframeIndex
+    from fleet.index import KeyframeIndex
 
     poses, keep, problems = [], [], []
     for i in range(len(ref)):
@@ -352,7 +352,7 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
         trivial.append(_score(job, gt, size, [(0, 0, size[0], size[1])], [], masks, compared=True))
         rec.update({
             "tp": s.tp, "fp": s.fp, "fn": s.fn, "correct": s.correct, "change_free": s.change_free,
-            "pred": [{"bbox": list(r.bbox), "kind": r.kind, "score": r.score} for r in regions],
+            "pred": [{"bbox": list(r.bbox), "kind": r.kind, "source": r.source, "score": r.score} for r in regions],
             "gt": [{"id": o.id, "kind": o.kind, "bbox": list(o.bbox)} for o in gt.objects],
             "paired": [[p, g, round(iou, 3)] for p, g, iou in s.pairs], "tags": s.tags,
         })

@@ -15,6 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from fleet.geometry import box_area as _area
+from fleet.geometry import box_intersection as _intersection
+from fleet.geometry import box_iou
+
 IOU_THRESHOLD = 0.3
 COVER_THRESHOLD = 0.5  # tolerant rule: the prediction covers ≥ 50 % of the GT box …
 COVER_MAX_AREA_RATIO = 4.0  # … and is at most 4× the GT box's area
@@ -56,25 +60,6 @@ DEFINITIONS: dict[str, str] = {
         "the exporter's own size label where the GT gives one."
     ),
 }
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU matrix [len(a) x len(b)] of boxes ``x0, y0, x1, y1`` (x1/y1 exclusive)."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    inter = _intersection(a, b)
-    union = _area(a)[:, None] + _area(b)[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-
-
-def _area(x: np.ndarray) -> np.ndarray:
-    return np.clip(x[:, 2] - x[:, 0], 0, None) * np.clip(x[:, 3] - x[:, 1], 0, None)
-
-
-def _intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
-    h = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
-    return np.clip(w, 0, None) * np.clip(h, 0, None)
 
 
 def one_to_one(score: np.ndarray, admissible: np.ndarray) -> list[tuple[int, int]]:

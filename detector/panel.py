@@ -2,7 +2,7 @@
 
 Tiles (left to right, top to bottom): query, reference, all query keypoints (matched green, unmatched
 red), overlap, segments (or the photometric change map where there is no segmenter), selected
-segments, final result (regions: red = added / cluster, yellow = segment, blue = missing).
+segments, final result (regions: red = added, yellow = added and found by a segment, blue = missing).
 """
 
 from __future__ import annotations
@@ -13,9 +13,14 @@ import cv2
 import numpy as np
 
 from detector.pipeline import Trace
-from detector.report import Report
+from fleet.report import Region, Report
 
-COLORS = {"segment": (0, 220, 255), "cluster": (0, 0, 255), "missing": (255, 120, 0)}  # BGR
+COLORS = {"segment": (0, 220, 255), "added": (0, 0, 255), "missing": (255, 120, 0)}  # BGR
+
+
+def _colour(r: Region) -> tuple[int, int, int]:
+    """Missing blue; added red — yellow when a segment found it."""
+    return COLORS["segment"] if (r.kind, r.source) == ("added", "segment") else COLORS[r.kind]
 
 
 def _title(img: np.ndarray, text: str) -> np.ndarray:
@@ -77,11 +82,11 @@ def render_panel(ref: np.ndarray, query: np.ndarray, report: Report, trace: Trac
     res = query.copy()
     for r in report.regions:
         x0, y0, x1, y1 = r.bbox
-        cv2.rectangle(res, (x0, y0), (x1 - 1, y1 - 1), COLORS[r.kind], 2)
+        cv2.rectangle(res, (x0, y0), (x1 - 1, y1 - 1), _colour(r), 2)
         if r.polygon:
-            cv2.polylines(res, [np.array(r.polygon, np.int32).reshape(-1, 1, 2)], True, COLORS[r.kind], 1)
+            cv2.polylines(res, [np.array(r.polygon, np.int32).reshape(-1, 1, 2)], True, _colour(r), 1)
         cv2.putText(res, f"{r.label or r.kind} {r.score:.2f}", (x0 + 2, max(12, y0 - 4)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, COLORS[r.kind], 1, cv2.LINE_AA)
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, _colour(r), 1, cv2.LINE_AA)
     status = report.status if report.status == "ok" else f"cannot_compare: {report.reason[:60]}"
     n_m = int(trace.query_matched.sum()) if len(trace.query_matched) else 0
     tiles = [

@@ -2,9 +2,9 @@
 
 The paper's method (preset ``paper``): match keypoints with threshold Δ; the overlap is the box of the
 matched query points; segment the query; an instance is anomalous when its unmatched keypoints outnumber
-its matched ones by ``margin`` (``segment`` regions, their points removed); the leftover unmatched query
-points in the overlap are clustered with DBSCAN (minPts 5, eps from the k-distance knee) → ``cluster``
-regions.
+its matched ones by ``margin`` (``added`` regions of source ``segment``, their points removed); the leftover
+unmatched query points in the overlap are clustered with DBSCAN (minPts 5, eps from the k-distance knee) →
+``added`` regions of source ``cluster`` (and, from unmatched reference points, ``missing`` ones).
 
 Our default (preset ``default``) keeps that skeleton and fixes what failed on real robot data (NOTES.md):
 - geometric overlap: a MAGSAC homography fitted to the matches above Δ; then every mutual candidate (any
@@ -20,7 +20,7 @@ Our default (preset ``default``) keeps that skeleton and fixes what failed on re
   overlap (a failed registration, not an object) are split into the DBSCAN clusters of their points;
 - the symmetric pass for removed objects: unmatched *reference* points mapped through H count as
   support too, and a changed component whose reference side stands out from its surroundings (colour
-  histograms) while the query side does not is ``missing``;
+  histograms) while the query side does not is ``missing`` (regions of the change map have source ``change``);
 - the nested pass: one changed component often holds two objects — a new one standing where a removed
   one was (replaced, moved onto), or a removed one behind an added one. After the component's own kind
   is decided, the *other* side's image (reference for an added region, query for a missing one) is
@@ -69,8 +69,9 @@ import cv2
 import numpy as np
 
 from detector.features import Backend, FeatureError, Features, Matches, get_backend
-from detector.report import Region, Report, cannot_compare
 from fleet.conf import ConfigError, merge_conf
+from fleet.geometry import box_iou
+from fleet.report import Region, RegionKind, Report, cannot_compare
 
 log = logging.getLogger(__name__)
 
@@ -563,8 +564,9 @@ class Pipeline:
                 trace.selected.append(mask)
                 used |= inside & q_unm
                 n_u, n_m = int((inside & q_unm).sum()), int((inside & q_matched).sum())
-                regions.append(Region("segment", _box(mask), float(np.clip(score, 0, 1)), _polygon(mask), label,
-                                      n_m, n_u))
+                regions.append(Region(kind="added", source="segment", bbox=_box(mask),
+                                      score=float(np.clip(score, 0, 1)), polygon=_polygon(mask), label=label,
+                                      n_matched=n_m, n_unmatched=n_u))
             timings["segment"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
@@ -573,7 +575,7 @@ class Pipeline:
             regions += self._change_regions(small, change_full, left, qf.keypoints[q_matched], r_unm_pts,
                                             ov.mask, regions, eps_cap, query, ref, ov.homography)
         else:
-            regions += self._cluster_regions(left, qf.keypoints[q_matched], "cluster", eps_cap, trace, (qw, qh))
+            regions += self._cluster_regions(left, qf.keypoints[q_matched], "added", eps_cap, trace, (qw, qh))
             if c["missing"] and len(r_unm_pts):
                 regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh))
         timings["regions"] = (time.perf_counter() - t) * 1e3
@@ -627,7 +629,7 @@ class Pipeline:
             if n_u >= 1 and n_u - n_m >= margin:
                 yield m, inst.label, inst.score, inside
 
-    def _cluster_regions(self, pts: np.ndarray, matched_pts: np.ndarray | None, kind: str,
+    def _cluster_regions(self, pts: np.ndarray, matched_pts: np.ndarray | None, kind: RegionKind,
                          eps_cap: float | None, trace: Trace, size: tuple[int, int]) -> list[Region]:
         """The paper's DBSCAN on leftover unmatched points; each cluster's box is its points' min/max."""
         from detector.calibrate import dbscan_eps
@@ -652,7 +654,8 @@ class Pipeline:
                 n_m = _in_box(matched_pts, box)
             hull = cv2.convexHull(p.astype(np.float32)).reshape(-1, 2) if len(p) >= 3 else p
             score = float(len(p) / (len(p) + n_m))
-            out.append(Region(kind, box, score, [(int(x), int(y)) for x, y in hull], None, n_m, len(p)))
+            out.append(Region(kind=kind, source="cluster", bbox=box, score=score,
+                              polygon=[(int(x), int(y)) for x, y in hull], n_matched=n_m, n_unmatched=len(p)))
         return out
 
     def _change(self, ref: np.ndarray, query: np.ndarray, hmat: np.ndarray, overlap: np.ndarray
@@ -774,7 +777,7 @@ class Pipeline:
                 out += self._split(comp, ch, unm, r_unm, scale_pts, eps_cap, matched)
                 continue
             box = self._scaled_box(comp, sx, sy, query.shape)
-            if any(_iou(box, b) > 0.5 for b in taken_boxes):
+            if taken_boxes and box_iou([box], taken_boxes).max() > 0.5:
                 continue  # already reported as a segment
             bh, bw = box[3] - box[1], box[2] - box[0]
             if p["max_sliver"] and bh >= 0.9 * query.shape[0] and bh >= p["max_sliver"] * bw:
@@ -783,7 +786,8 @@ class Pipeline:
                 continue  # parallax or repetitive texture, not an object
             kind = self._added_or_missing(comp, small, n_u, n_r)
             score = float(np.clip(ch[comp].mean(), 0, 1))  # mean change inside the region
-            out.append(Region(kind, box, score, _polygon(comp, sx), None, n_m, n_u if kind == "cluster" else n_r))
+            out.append(Region(kind=kind, source="change", bbox=box, score=score, polygon=_polygon(comp, sx),
+                              n_matched=n_m, n_unmatched=n_u if kind == "added" else n_r))
             if p["nested"]:
                 out += self._nested(comp, box, kind, small, unm, r_unm, scale_pts, query.shape)
         return out
@@ -795,19 +799,19 @@ class Pipeline:
         return (max(0, int(np.floor(x0 / sx))), max(0, int(np.floor(y0 / sy))),
                 min(w, int(np.ceil(x1 / sx))), min(h, int(np.ceil(y1 / sy))))
 
-    def _added_or_missing(self, comp: np.ndarray, small: dict[str, Any], n_u: int, n_r: int) -> str:
-        """``cluster`` (added) or ``missing``: the foreign thing is the side that differs from its surroundings.
+    def _added_or_missing(self, comp: np.ndarray, small: dict[str, Any], n_u: int, n_r: int) -> RegionKind:
+        """``added`` or ``missing``: the foreign thing is the side that differs from its surroundings.
 
         The ring around the change is background in both images. Added: the query's region has colours its
         ring lacks (the reference's region looks like its ring); removed: the other way round. Colour
         histograms (Lab, Bhattacharyya distance) of region vs ring, query side against reference side.
         """
         if not self.conf["missing"]:
-            return "cluster"
+            return "added"
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15))
         ring = (cv2.dilate(comp.astype(np.uint8), k) > 0) & ~comp & small["valid"]
         if ring.sum() < 20:
-            return "cluster" if n_u >= n_r else "missing"
+            return "added" if n_u >= n_r else "missing"
 
         def dist(img: np.ndarray) -> float:
             hists = []
@@ -817,7 +821,7 @@ class Pipeline:
             return float(cv2.compareHist(hists[0], hists[1], cv2.HISTCMP_BHATTACHARYYA))
 
         dq, dr = dist(small["lab_q"]), dist(small["lab_r"])
-        return "missing" if dr > dq else "cluster"
+        return "missing" if dr > dq else "added"
 
     def _foreign(self, comp: np.ndarray, lab: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """Pixels of ``comp`` whose colour (``lab``, one side's Lab image) is rare in the ring around it
@@ -854,7 +858,7 @@ class Pipeline:
         sx, sy = small["scale"]
         out: list[Region] = []
         boxes = [box]
-        for kind, lab, pts in (("cluster", small["lab_q"], unm), ("missing", small["lab_r"], r_unm)):
+        for kind, lab, pts in (("added", small["lab_q"], unm), ("missing", small["lab_r"], r_unm)):
             if kind == primary and not p["nested_same"]:
                 continue
             fg = self._foreign(comp, lab, small["valid"]).astype(np.uint8)
@@ -874,11 +878,12 @@ class Pipeline:
                 if kind == "missing" and p["nested_outside"] > 0 and float((~own[m]).mean()) < p["nested_outside"]:
                     continue
                 b = self._scaled_box(m, sx, sy, shape)
-                if _area(b) < p["nested_min_frac"] * _area(box) or any(_iou(b, o) > p["nested_iou"] for o in boxes):
+                if _area(b) < p["nested_min_frac"] * _area(box) or box_iou([b], boxes).max() > p["nested_iou"]:
                     continue
                 boxes.append(b)
-                out.append(Region(kind, b, float(np.clip(small["change"][m].mean(), 0, 1)), _polygon(m, sx),
-                                  None, 0, int(nu[i])))
+                out.append(Region(kind=kind, source="change", bbox=b,
+                                  score=float(np.clip(small["change"][m].mean(), 0, 1)), polygon=_polygon(m, sx),
+                                  n_matched=0, n_unmatched=int(nu[i])))
         return out
 
     def _split(self, comp: np.ndarray, ch: np.ndarray, unm: np.ndarray, r_unm: np.ndarray, scale_pts: np.ndarray,
@@ -907,17 +912,9 @@ class Pipeline:
             if len(q) - n_m < c["margin"]:
                 continue
             hull = cv2.convexHull(q.astype(np.float32)).reshape(-1, 2)
-            out.append(Region("cluster", box, float(np.clip(sub.mean(), 0, 1)),
-                              [(int(x), int(y)) for x, y in hull], None, n_m, len(q)))
+            out.append(Region(kind="added", source="cluster", bbox=box, score=float(np.clip(sub.mean(), 0, 1)),
+                              polygon=[(int(x), int(y)) for x, y in hull], n_matched=n_m, n_unmatched=len(q)))
         return out
-
-
-def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
-    ix = max(0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def _area(b: tuple[int, int, int, int]) -> int:

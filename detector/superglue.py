@@ -33,6 +33,7 @@ from torch import nn
 
 from detector import superpoint as sp
 from detector.features import (
+    BACKENDS,
     Backend,
     FeatureError,
     Features,
@@ -305,7 +306,6 @@ class SuperPointSuperGlue(Backend):
     """
 
     name = "superpoint-superglue"
-    default_delta: ClassVar[float] = 0.2  # SuperGlue's published match_threshold
     default_conf: ClassVar[dict[str, Any]] = {
         "weights_dir": None,  # folder with superpoint_v1.pth + superglue_{indoor,outdoor}.pth (required)
         "superglue": "indoor",  # which SuperGlue weights: "indoor" (ScanNet) or "outdoor" (MegaDepth)
@@ -313,7 +313,7 @@ class SuperPointSuperGlue(Backend):
         "keypoint_threshold": 0.005,  # minimum SuperPoint score of a keypoint
         "nms_radius": 4,  # px; kept keypoints are more than this apart (Chebyshev), 0 = no NMS
         "remove_borders": 4,  # px at each image edge where keypoints are dropped
-        "resize": 0,  # longest side in px the network sees, images are only shrunk (0 = native)
+        "resize": BACKENDS[name].input_size,  # longest side in px the network sees, images are only shrunk (0 = native)
         "sinkhorn_iterations": 100,  # optimal-transport iterations (the paper uses 100)
         "bf16": False,  # bfloat16 autocast for the networks (Sinkhorn stays float32); needs CPU bf16 units
         "threads": 0,  # torch intra-op threads (0 = library default); process-wide

@@ -6,6 +6,7 @@ Conventions (written once, imported everywhere):
 - Camera frame: OpenCV optical frame, x right, y down, z forward.
 - A ``Pose`` maps points from its child frame into its parent frame: ``p_parent = R @ p_child + t``.
 - Quaternions are ``(qx, qy, qz, qw)``, as in the TUM trajectory format.
+- Image boxes are ``(x0, y0, x1, y1)`` in pixels, ``x1``/``y1`` exclusive; ``box_iou`` is the one IoU.
 """
 
 from __future__ import annotations
@@ -170,3 +171,35 @@ class CameraModel(msgspec.Struct, frozen=True):
 # The optical frame seen from the base frame when the camera looks straight ahead along base +x:
 # camera z = base x, camera x = -base y, camera y = -base z.
 OPTICAL_FROM_BASE_FORWARD = Rotation.from_matrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+
+
+# ------------------------------------------------------------------------------------------ image boxes
+Box = tuple[int, int, int, int]
+
+
+def box_area(boxes: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
+    """Areas [N] of boxes [N x 4] ``x0, y0, x1, y1`` (an inverted box has area 0)."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    return np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+
+
+def box_intersection(a: np.ndarray | Sequence[Sequence[float]], b: np.ndarray | Sequence[Sequence[float]]
+                     ) -> np.ndarray:
+    """Intersection areas [len(a) x len(b)] of two sets of boxes."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    w = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
+    h = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
+    return np.clip(w, 0, None) * np.clip(h, 0, None)
+
+
+def box_iou(a: np.ndarray | Sequence[Sequence[float]], b: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
+    """IoU matrix [len(a) x len(b)] of boxes ``x0, y0, x1, y1`` (0 where both are empty)."""
+    inter = box_intersection(a, b)
+    union = box_area(a)[:, None] + box_area(b)[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """IoU of two single boxes (``box_iou`` of one against one)."""
+    return float(box_iou([a], [b])[0, 0])

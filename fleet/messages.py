@@ -3,6 +3,14 @@
 Every put carries an ``Attachment`` (sequence number, source timestamp, source id — the rmw_zenoh
 convention), so a receiver can count gaps and measure latency without decoding the payload.
 A decoder that meets a newer ``schema`` rejects the message with a clear error instead of misreading it.
+
+Schema history (``SCHEMA_VERSION`` is what this build writes; it reads every version up to it):
+
+- 2: a region's ``kind`` is what changed (``added`` | ``missing``) and the new ``source`` says how it was
+  found (``segment`` | ``cluster`` | ``change``). A schema-1 ``AnomalyReport`` is still read: kind
+  ``segment`` / ``cluster`` becomes kind ``added`` with that source, ``missing`` stays ``missing`` with
+  source ``unknown`` (``fleet.report.RegionV1``). Other messages are unchanged.
+- 1: the first contract (one region ``kind``: ``segment`` | ``cluster`` | ``missing``).
 """
 
 from __future__ import annotations
@@ -13,11 +21,11 @@ from typing import Literal
 
 import msgspec
 
-from detector.features import ENCODER, Features, decoder
-from detector.report import Report
+from fleet.features import ENCODER, Features, decoder
 from fleet.geometry import CameraModel, Pose
+from fleet.report import Report, ReportV1
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class Attachment(msgspec.Struct, array_like=True):
@@ -126,6 +134,25 @@ class MessageError(ValueError):
     """A payload that is not a valid fleetwatch message (the reason says what is wrong)."""
 
 
+class _AnomalyReportV1(AnomalyReport, tag="anomalies"):
+    """Schema 1 of ``AnomalyReport``: the same fields, with a schema-1 report (one region vocabulary)."""
+
+    report: ReportV1
+
+    def upgrade(self) -> AnomalyReport:
+        fields = {f: getattr(self, f) for f in self.__struct_fields__ if f not in ("report", "schema")}
+        return AnomalyReport(**fields, report=self.report.upgrade())
+
+
+class _Schema(msgspec.Struct, tag="anomalies"):
+    """Only the schema number of an ``AnomalyReport`` (every other field is skipped while decoding)."""
+
+    schema: int = 1
+
+
+# readers of older schemas: (type, schema) → (the struct that reads it, how to make the current type of it)
+_OLDER: dict[type, tuple[int, type]] = {AnomalyReport: (1, _AnomalyReportV1)}
+_SCHEMA_OF: dict[type, type] = {AnomalyReport: _Schema}
 _DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
 
 
@@ -133,13 +160,25 @@ def encode(msg: msgspec.Struct) -> bytes:
     return ENCODER.encode(msg)
 
 
-def decode(data: bytes, typ: type):
-    """Decode ``data`` as ``typ``; any failure (garbage, wrong type, newer schema) is a ``MessageError``."""
+def _decoder(typ: type) -> msgspec.msgpack.Decoder:
     dec = _DECODERS.get(typ)
     if dec is None:
         dec = _DECODERS[typ] = decoder(typ)
+    return dec
+
+
+def decode(data: bytes, typ: type):
+    """Decode ``data`` as ``typ``; any failure (garbage, wrong type, newer schema) is a ``MessageError``.
+
+    A message of an older schema that changed since (see the module docstring) is read with its own struct
+    and returned as the current type.
+    """
     try:
-        msg = dec.decode(data)
+        older = _OLDER.get(typ)
+        if older is not None and _decoder(_SCHEMA_OF[typ]).decode(data).schema <= older[0]:
+            msg = _decoder(older[1]).decode(data).upgrade()
+        else:
+            msg = _decoder(typ).decode(data)
     except (msgspec.DecodeError, msgspec.ValidationError, ValueError, KeyError, TypeError) as e:
         raise MessageError(f"malformed {getattr(typ, '__name__', typ)} message: {e}") from e
     if getattr(msg, "schema", SCHEMA_VERSION) > SCHEMA_VERSION:

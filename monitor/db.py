@@ -6,6 +6,12 @@ short (milliseconds), so a lock is simpler and as fast as a connection pool.
 
 A file that is locked by another process or that is not a readable fleetwatch database is refused at
 open with a ``DatabaseError`` naming the file and what to do; it is never deleted, migrated or written.
+
+Schema history: 2 — a sighting's ``kind`` is what changed (``added`` | ``missing``) and ``source`` how the
+detector found it; an incident lists its ``sources``. A schema-1 file (one region ``kind``: ``segment`` |
+``cluster`` | ``missing``, an incident's ``region_kinds``) is migrated in place, in one transaction, when
+it is opened (``_migrate_1_to_2``): ``segment`` / ``cluster`` become kind ``added`` with that source,
+``missing`` stays ``missing`` with source ``unknown`` — as ``fleet.report.RegionV1.upgrade`` reads v1 reports.
 """
 
 from __future__ import annotations
@@ -21,9 +27,9 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 STATES = ("open", "acknowledged", "dismissed")
-KINDS = ("added", "missing")
+KINDS = ("added", "missing")  # fleet.report.KINDS: what changed
 # action → the state it leads to
 ACTIONS = {"ack": "acknowledged", "dismiss": "dismissed", "reopen": "open"}
 
@@ -32,7 +38,7 @@ CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS incidents (
     id INTEGER PRIMARY KEY,
     kind TEXT NOT NULL,                 -- added | missing
-    region_kinds TEXT NOT NULL,         -- JSON list of detector region kinds seen (segment, cluster, missing)
+    sources TEXT NOT NULL,              -- JSON list of how the detector found its sightings (segment, cluster, ...)
     label TEXT,
     state TEXT NOT NULL DEFAULT 'open',
     x REAL, y REAL, z REAL,             -- best world estimate (map frame, metres)
@@ -60,7 +66,7 @@ CREATE TABLE IF NOT EXISTS sightings (
     incident_id INTEGER NOT NULL REFERENCES incidents(id),
     frame_id INTEGER,                   -- NULL once the full frames were pruned
     robot_id TEXT NOT NULL, camera TEXT NOT NULL, detector_id TEXT, seq INTEGER, stamp REAL NOT NULL,
-    kind TEXT NOT NULL, label TEXT, score REAL NOT NULL,
+    kind TEXT NOT NULL, source TEXT NOT NULL DEFAULT 'unknown', label TEXT, score REAL NOT NULL,
     bbox TEXT NOT NULL, polygon TEXT NOT NULL, area REAL NOT NULL,
     image_w INTEGER, image_h INTEGER,
     ox REAL, oy REAL, oz REAL, dx REAL, dy REAL, dz REAL,   -- ray through the bbox centre (map)
@@ -158,6 +164,43 @@ def _json(v: Any) -> str:
     return json.dumps(v, separators=(",", ":"))
 
 
+def _schema_version(conn: sqlite3.Connection) -> int | None:
+    """The file's schema, or None for a new, empty file."""
+    tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    if "incidents" not in tables:
+        return None
+    row = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone() if "meta" in tables else None
+    return int(row[0]) if row else 1
+
+
+# schema-1 region kind → (kind, source), as ``fleet.report.RegionV1.upgrade``
+_V1_KIND = {"segment": ("added", "segment"), "cluster": ("added", "cluster"), "missing": ("missing", "unknown")}
+
+
+def _migrate_1_to_2(conn: sqlite3.Connection, path: Path) -> None:
+    """Split schema 1's one region ``kind`` into kind (what changed) and source (how it was found)."""
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        conn.execute("ALTER TABLE sightings ADD COLUMN source TEXT NOT NULL DEFAULT 'unknown'")
+        conn.execute("UPDATE sightings SET source=kind, kind='added' WHERE kind IN ('segment', 'cluster')")
+        conn.execute("ALTER TABLE incidents RENAME COLUMN region_kinds TO sources")
+        for iid, kinds in conn.execute("SELECT id, sources FROM incidents").fetchall():
+            sources = sorted({_V1_KIND.get(k, ("", k))[1] for k in json.loads(kinds)})
+            conn.execute("UPDATE incidents SET sources=? WHERE id=?", (_json(sources), iid))
+        for fid, regions in conn.execute("SELECT id, regions FROM frames").fetchall():
+            out = []
+            for r in json.loads(regions):
+                kind, source = _V1_KIND.get(r.get("kind"), (r.get("kind"), "unknown"))
+                out.append({**r, "kind": kind, "source": source})
+            conn.execute("UPDATE frames SET regions=? WHERE id=?", (_json(out), fid))
+        conn.execute("UPDATE meta SET value='2' WHERE key='schema_version'")
+        conn.execute("COMMIT")
+    except BaseException:
+        conn.execute("ROLLBACK")
+        raise
+    log.info("%s: migrated the monitor database from schema 1 to 2 (region kind / source)", path)
+
+
 class Database:
     """Thread-safe access to the monitor's tables. Open with ``Database.open(path)``; close when done."""
 
@@ -191,6 +234,9 @@ class Database:
                 log.warning("%s: journal mode is %s, not WAL (file system without shared memory?)", p, mode)
             conn.execute("PRAGMA synchronous=NORMAL")
             conn.execute("PRAGMA foreign_keys=ON")
+            version = _schema_version(conn)
+            if version == 1:
+                _migrate_1_to_2(conn, p)
             conn.executescript(_SCHEMA)
             conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
         except sqlite3.OperationalError as e:
@@ -240,7 +286,7 @@ class Database:
     def insert_incident(self, row: dict[str, Any]) -> int:
         now = time.time()
         cur = self.execute(
-            "INSERT INTO incidents(kind, region_kinds, label, state, x, y, z, gx, gy, n_ground, method,"
+            "INSERT INTO incidents(kind, sources, label, state, x, y, z, gx, gy, n_ground, method,"
             " first_stamp, last_stamp, n_sightings, robots, cameras, first_seen, last_seen, created_at, updated_at)"
             " VALUES (?,?,?,'open',?,?,?,?,?,?,?,?,?,0,'[]','[]',?,?,?,?)",
             (row["kind"], _json([]), row.get("label"), row.get("x"), row.get("y"), row.get("z"),
@@ -250,8 +296,8 @@ class Database:
         return int(cur.lastrowid)
 
     def insert_sighting(self, s: dict[str, Any]) -> int:
-        cols = ("incident_id", "frame_id", "robot_id", "camera", "detector_id", "seq", "stamp", "kind", "label",
-                "score", "bbox", "polygon", "area", "image_w", "image_h", "ox", "oy", "oz", "dx", "dy", "dz",
+        cols = ("incident_id", "frame_id", "robot_id", "camera", "detector_id", "seq", "stamp", "kind", "source",
+                "label", "score", "bbox", "polygon", "area", "image_w", "image_h", "ox", "oy", "oz", "dx", "dy", "dz",
                 "gx", "gy", "ground_clamped", "reference_id", "latency_ms", "received_at")
         vals = [s.get(c) for c in cols]
         vals[cols.index("bbox")] = _json(list(s["bbox"]))
@@ -265,7 +311,7 @@ class Database:
 
     def update_incident(self, incident_id: int, fields: dict[str, Any]) -> None:
         fields = dict(fields, updated_at=time.time())
-        for k in ("robots", "cameras", "region_kinds"):
+        for k in ("robots", "cameras", "sources"):
             if k in fields and not isinstance(fields[k], str):
                 fields[k] = _json(sorted(fields[k]))
         sets = ", ".join(f"{k}=?" for k in fields)
@@ -370,7 +416,7 @@ class Database:
     def _incident_rows(self, clause: str, params: list[Any], limit: int) -> list[dict[str, Any]]:
         sql = (
             "SELECT i.*, s.robot_id, s.camera, s.stamp, s.score, s.bbox, s.kind, s.label,"
-            " c.sighting_id IS NOT NULL, s.frame_id"
+            " c.sighting_id IS NOT NULL, s.frame_id, s.source"
             " FROM incidents i LEFT JOIN sightings s ON s.id = i.best_sighting_id"
             f" LEFT JOIN crops c ON c.sighting_id = s.id {clause}"
             " ORDER BY i.last_seen DESC, i.id DESC LIMIT ?"
@@ -379,7 +425,7 @@ class Database:
             cur = self._conn.execute(sql, [*params, int(limit)])
             names = [d[0] for d in cur.description]
             rows = cur.fetchall()
-        n = len(names) - 9
+        n = len(names) - 10
         out = []
         for r in rows:
             d = dict(zip(names[:n], r[:n], strict=True))
@@ -387,7 +433,8 @@ class Database:
             if d["best_sighting_id"] is not None and r[n] is not None:
                 sid = d["best_sighting_id"]
                 best = {"sighting_id": sid, "robot_id": r[n], "camera": r[n + 1], "stamp": r[n + 2],
-                        "score": r[n + 3], "bbox": json.loads(r[n + 4]), "kind": r[n + 5], "label": r[n + 6],
+                        "score": r[n + 3], "bbox": json.loads(r[n + 4]), "kind": r[n + 5], "source": r[n + 9],
+                        "label": r[n + 6],
                         "query_url": f"/api/sightings/{sid}/query.jpg" if r[n + 7] else None,
                         "reference_url": f"/api/sightings/{sid}/reference.jpg" if r[n + 7] else None,
                         "frame_url": f"/api/sightings/{sid}/frame.jpg" if r[n + 8] else None}
@@ -400,7 +447,7 @@ class Database:
                 "SELECT s.id, s.robot_id, s.camera, s.detector_id, s.seq, s.stamp, s.kind, s.label, s.score,"
                 " s.bbox, s.polygon, s.image_w, s.image_h, s.gx, s.gy, s.ground_clamped, s.reference_id,"
                 " s.latency_ms, c.query_crop IS NOT NULL, c.reference_crop IS NOT NULL, s.frame_id,"
-                " f.query_jpeg IS NOT NULL, f.reference_jpeg IS NOT NULL, f.regions"
+                " f.query_jpeg IS NOT NULL, f.reference_jpeg IS NOT NULL, f.regions, s.source"
                 " FROM sightings s LEFT JOIN frames f ON f.id = s.frame_id LEFT JOIN crops c ON c.sighting_id = s.id"
                 " WHERE s.incident_id=? ORDER BY s.id DESC LIMIT ?", (incident_id, int(limit)))
             rows = cur.fetchall()
@@ -409,7 +456,8 @@ class Database:
             sid = r[0]
             out.append({
                 "id": sid, "robot_id": r[1], "camera": r[2], "detector_id": r[3], "seq": r[4], "stamp": r[5],
-                "kind": r[6], "label": r[7], "score": r[8], "bbox": json.loads(r[9]), "polygon": json.loads(r[10]),
+                "kind": r[6], "source": r[24], "label": r[7], "score": r[8], "bbox": json.loads(r[9]),
+                "polygon": json.loads(r[10]),
                 "image_size": [r[11], r[12]],
                 "ground": None if r[13] is None else {"x": r[13], "y": r[14], "clamped": bool(r[15])},
                 "reference_id": r[16], "latency_ms": r[17],
@@ -478,7 +526,7 @@ class _Txn:
 def _incident_dict(d: dict[str, Any], best: dict[str, Any] | None) -> dict[str, Any]:
     pos = None if d["x"] is None else {"x": d["x"], "y": d["y"], "z": d["z"]}
     return {
-        "id": d["id"], "kind": d["kind"], "region_kinds": json.loads(d["region_kinds"]), "label": d["label"],
+        "id": d["id"], "kind": d["kind"], "sources": json.loads(d["sources"]), "label": d["label"],
         "state": d["state"], "position": pos, "method": d["method"],
         "first_stamp": d["first_stamp"], "last_stamp": d["last_stamp"], "n_sightings": d["n_sightings"],
         "first_seen": d["first_seen"], "last_seen": d["last_seen"],

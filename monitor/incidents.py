@@ -11,10 +11,10 @@ World position of a region (map frame, z up):
   from the robot's poses and ``fleet.toml``); such sightings merge by robot, camera, kind and image
   overlap with recent sightings instead.
 
-Merging: a sighting joins the nearest incident of the same kind (``missing`` vs added kinds ``segment`` /
-``cluster``) whose position, or mean ground estimate, is within ``merge_radius_m`` (horizontal distance),
-whatever robot or camera saw it. Operator state is kept: a dismissed incident seen again stays dismissed
-(it was a false alarm), with its last sighting updated.
+Merging: a sighting joins the nearest incident of the same kind (``added`` or ``missing``; how the detector
+found it — its ``source`` — does not matter) whose position, or mean ground estimate, is within
+``merge_radius_m`` (horizontal distance), whatever robot or camera saw it. Operator state is kept: a
+dismissed incident seen again stays dismissed (it was a false alarm), with its last sighting updated.
 """
 
 from __future__ import annotations
@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from detector.report import Region
-from fleet.geometry import CameraModel, Pose
+from fleet import images
+from fleet.geometry import CameraModel, Pose, box_iou
+from fleet.report import Region
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +51,6 @@ default_conf: dict[str, Any] = {
 
 class ReportError(ValueError):
     """A report whose contents cannot be used (bad box, bad pose); the message says what is wrong."""
-
-
-def kind_group(region_kind: str) -> str:
-    """``missing`` stays ``missing``; ``segment`` and ``cluster`` are things that were ``added``."""
-    return "missing" if region_kind == "missing" else "added"
 
 
 # ------------------------------------------------------------------------------------------ geometry
@@ -112,14 +108,6 @@ def triangulate(origins: np.ndarray, directions: np.ndarray, min_baseline: float
     return p
 
 
-def iou(a: tuple[int, int, int, int] | list[int], b: tuple[int, int, int, int] | list[int]) -> float:
-    ix = max(0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def check_region(region: Region, size: tuple[int, int]) -> None:
     x0, y0, x1, y1 = region.bbox
     if not (x1 > x0 and y1 > y0):
@@ -141,12 +129,10 @@ def check_pose(pose: Pose) -> None:
 
 # ------------------------------------------------------------------------------------------ thumbnails
 def _decode(jpeg: bytes) -> np.ndarray | None:
-    import cv2
-
-    if not jpeg:
+    try:
+        return images.decode(jpeg, "jpeg") if jpeg else None
+    except images.ImageError:
         return None
-    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-    return img
 
 
 def crop_pair(query: np.ndarray | None, reference: np.ndarray | None, region: Region, size: tuple[int, int],
@@ -188,8 +174,10 @@ def crop_pair(query: np.ndarray | None, reference: np.ndarray | None, region: Re
             _dashed_rect(crop, p0, p1, colour, thick)
         elif not region.polygon:
             cv2.rectangle(crop, p0, p1, colour, thick, cv2.LINE_AA)
-        ok, buf = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, int(conf["jpeg_quality"])])
-        return buf.tobytes() if ok else b""
+        try:
+            return images.encode(crop, "jpeg", jpeg_quality=int(conf["jpeg_quality"]))
+        except images.ImageError:
+            return b""
 
     w, h = size
     q = r = None
@@ -250,8 +238,8 @@ class IncidentBuilder:
         if size == (0, 0) and qimg is not None:
             size = (qimg.shape[1], qimg.shape[0])
         crops = [crop_pair(qimg, rimg, r, size, self.conf) for r in rep.regions]
-        regions_json = [{"kind": r.kind, "bbox": list(r.bbox), "score": r.score, "label": r.label,
-                         "polygon": [list(p) for p in r.polygon]} for r in rep.regions]
+        regions_json = [{"kind": r.kind, "source": r.source, "bbox": list(r.bbox), "score": r.score,
+                         "label": r.label, "polygon": [list(p) for p in r.polygon]} for r in rep.regions]
 
         events = []
         with self.db.transaction():
@@ -265,7 +253,7 @@ class IncidentBuilder:
                 inc_id = self._merge(s)
                 events.append({"incident_id": inc_id, "sighting": {
                     "id": s["id"], "robot_id": msg.robot_id, "camera": msg.camera, "seq": msg.seq,
-                    "stamp": msg.stamp, "kind": region.kind}})
+                    "stamp": msg.stamp, "kind": region.kind, "source": region.source}})
         for e in events:
             e["incident"] = self.db.incident(e.pop("incident_id"))
         return events
@@ -274,7 +262,8 @@ class IncidentBuilder:
         x0, y0, x1, y1 = region.bbox
         s: dict[str, Any] = {
             "robot_id": msg.robot_id, "camera": msg.camera, "detector_id": msg.detector_id, "seq": msg.seq,
-            "stamp": msg.stamp, "kind": region.kind, "label": region.label, "score": float(region.score),
+            "stamp": msg.stamp, "kind": region.kind, "source": region.source, "label": region.label,
+            "score": float(region.score),
             "bbox": list(region.bbox), "polygon": region.polygon, "area": float((x1 - x0) * (y1 - y0)),
             "image_w": size[0], "image_h": size[1], "reference_id": msg.reference_id,
             "latency_ms": msg.latency_ms, "received_at": received_at,
@@ -289,7 +278,7 @@ class IncidentBuilder:
 
     def _merge(self, s: dict[str, Any]) -> int:
         db, conf = self.db, self.conf
-        kind = kind_group(s["kind"])
+        kind = s["kind"]
         inc = self._find(s, kind)
         if inc is None:
             located = s.get("gx") is not None
@@ -301,7 +290,7 @@ class IncidentBuilder:
                 "n_ground": 0, "gx": s.get("gx"), "gy": s.get("gy"), "best_sighting_id": None, "best_score": None,
                 "best_area": None,
                 "first_stamp": s["stamp"], "last_stamp": s["stamp"], "n_sightings": 0, "label": s["label"],
-                "robots": "[]", "cameras": "[]", "region_kinds": "[]", "method": "ground" if located else "unlocated"}
+                "robots": "[]", "cameras": "[]", "sources": "[]", "method": "ground" if located else "unlocated"}
         s["incident_id"] = inc["id"]
         sid = db.insert_sighting(s)
         s["id"] = sid
@@ -312,7 +301,7 @@ class IncidentBuilder:
             "last_seen": s["received_at"],
             "robots": set(json.loads(inc["robots"])) | {s["robot_id"]},
             "cameras": set(json.loads(inc["cameras"])) | {f"{s['robot_id']}/{s['camera']}"},
-            "region_kinds": set(json.loads(inc["region_kinds"])) | {s["kind"]},
+            "sources": set(json.loads(inc["sources"])) | {s["source"]},
             "label": inc["label"] or s["label"],
         }
         better = inc["best_score"] is None or s["score"] > inc["best_score"] + 1e-9 or (
@@ -371,7 +360,7 @@ class IncidentBuilder:
         db, conf = self.db, self.conf
         cols = ("id", "x", "y", "gx", "gy", "n_ground", "best_sighting_id", "best_score", "best_area", "first_stamp",
                 "last_stamp",
-                "n_sightings", "label", "robots", "cameras", "region_kinds", "method")
+                "n_sightings", "label", "robots", "cameras", "sources", "method")
         sel = f"SELECT {', '.join(cols)} FROM incidents"
         if s.get("gx") is not None:
             r = float(conf["merge_radius_m"])
@@ -394,8 +383,11 @@ class IncidentBuilder:
             " WHERE s.robot_id=? AND s.camera=? AND s.stamp>=? AND i.kind=? AND i.method='unlocated'"
             " ORDER BY s.id DESC LIMIT 50",
             (s["robot_id"], s["camera"], s["stamp"] - conf["unlocated_window_s"], kind))
-        for inc_id, bbox in rows:
-            if iou(json.loads(bbox), s["bbox"]) >= conf["unlocated_iou"]:
+        if not rows:
+            return None
+        overlap = box_iou([json.loads(bbox) for _, bbox in rows], [s["bbox"]])[:, 0]
+        for (inc_id, _), o in zip(rows, overlap, strict=True):  # newest first
+            if o >= conf["unlocated_iou"]:
                 row = db.query(f"{sel} WHERE id=?", (inc_id,))[0]
                 return dict(zip(cols, row, strict=True))
         return None

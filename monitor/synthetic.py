@@ -2,8 +2,8 @@
 
 Objects are boxes standing on the floor at known map positions; a robot's camera (pinhole, extrinsics as
 in ``fleet.toml``) sees them from its base pose, and each visible object becomes a ``Region`` whose bbox is
-the projection of its eight corners. Images are a fixed textured background; an added box (``segment``
-/ ``cluster``) is drawn in the query, a ``missing`` one in the reference. Nothing here is used by the monitor itself.
+the projection of its eight corners. Images are a fixed textured background; an ``added`` box is drawn in
+the query, a ``missing`` one in the reference. Nothing here is used by the monitor itself.
 """
 
 from __future__ import annotations
@@ -14,9 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from detector.report import Region, Report
+from fleet import images
 from fleet.geometry import CameraModel, Pose
 from fleet.messages import AnomalyReport
+from fleet.report import Region, RegionKind, RegionSource, Report
 
 INTRINSICS = CameraModel(width=640, height=480, fx=500.0, fy=500.0, cx=320.0, cy=240.0)
 # base → camera: 0.2 m ahead, 1.2 m up, looking along base +x (as the demo fleet.toml)
@@ -31,7 +32,8 @@ class Box:
     y: float
     size: float = 0.4
     height: float = 0.5
-    kind: str = "segment"
+    kind: RegionKind = "added"
+    source: RegionSource = "segment"  # how the detector would have found it
     label: str | None = None
 
     def corners(self) -> np.ndarray:
@@ -83,12 +85,7 @@ def background(k: CameraModel = INTRINSICS) -> np.ndarray:
 
 
 def jpeg(img: np.ndarray, quality: int = 85) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf.tobytes()
+    return images.encode(img, "jpeg", jpeg_quality=quality)
 
 
 def make_report(robot_id: str, camera: str, seq: int, stamp: float, base: Pose, boxes: list[Box],
@@ -107,8 +104,8 @@ def make_report(robot_id: str, camera: str, seq: int, stamp: float, base: Pose, 
         hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
         poly = [(int(round(x)), int(round(y))) for x, y in hull]
         area = (bbox[2] - bbox[0]) * (bbox[3] - bbox[1])
-        regions.append(Region(kind=b.kind, bbox=bbox, score=round(min(0.99, score + area / 4e5), 4), polygon=poly,
-                              label=b.label, n_unmatched=12))
+        regions.append(Region(kind=b.kind, source=b.source, bbox=bbox, score=round(min(0.99, score + area / 4e5), 4),
+                              polygon=poly, label=b.label, n_unmatched=12))
         polys.append(np.array(poly, np.int32))
         missing.append(b.kind == "missing")
     q = r = b""

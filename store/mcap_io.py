@@ -162,7 +162,11 @@ def calibration_view(camera: str, model: CameraModel, stamp: float = 0.0):
     )
 
 
-_KIND_COLOUR = {"segment": (1.0, 0.2, 0.2), "cluster": (1.0, 0.6, 0.0), "missing": (0.2, 0.6, 1.0)}
+def _colour(kind: str, source: str) -> tuple[float, float, float]:
+    """Missing blue; added red when a segment, orange when found by clusters or the change map."""
+    if kind == "missing":
+        return (0.2, 0.6, 1.0)
+    return (1.0, 0.2, 0.2) if source == "segment" else (1.0, 0.6, 0.0)
 
 
 def annotations_view(report: AnomalyReport):
@@ -176,7 +180,7 @@ def annotations_view(report: AnomalyReport):
     ts = _ts(report.stamp)
     points, texts = [], []
     for region in report.report.regions:
-        r, g, b = _KIND_COLOUR.get(region.kind, (1.0, 0.0, 1.0))
+        r, g, b = _colour(region.kind, region.source)
         x0, y0, x1, y1 = region.bbox
         outline = region.polygon or [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
         points.append(PointsAnnotation(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -14,7 +15,7 @@ from detector.synth import make_pair
 
 
 def detect(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fleet.cli", "detect", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "fleetwatch", "detect", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -46,7 +47,8 @@ def test_detect_json_and_panel(files):
 def test_detect_demo(tmp_path):
     r = detect("--demo", str(tmp_path / "demo"), "--backend", "orb")
     assert r.returncode == 0, r.stderr
-    assert "demo pair written" in r.stdout and "cluster" in r.stdout
+    assert "demo pair written" in r.stdout
+    assert re.search(r"^\s+added\s+bbox=", r.stdout, re.M), r.stdout  # the pasted object: a region of kind added
     assert (tmp_path / "demo" / "panel.png").exists() and (tmp_path / "demo" / "query.png").exists()
 
 
@@ -60,7 +62,7 @@ def test_detect_bad_input_exits_2(files, tmp_path, capsys):
     r = detect(files["ref"], files["bad"], "--backend", "sift")
     assert r.returncode == 2 and "bad.png: not a readable image" in r.stderr
     # the other bad inputs in-process (same code path, no interpreter start-up each)
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     cal = tmp_path / "cal.json"
     cal.write_text("{not json")
@@ -79,7 +81,7 @@ def test_detect_bad_input_exits_2(files, tmp_path, capsys):
 
 def test_detect_uses_calibration(files, tmp_path, capsys):
     from detector.calibrate import Calibration, save_calibration
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     cal = Calibration(camera="front", backend="sift", backend_settings={}, deltas=[0.0], curve=[1.0],
                       band_min=[1.0], band_max=[1.0], delta=0.3, n_pairs=4)

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from detector.features import Features
-from detector.report import Region, Report
 from fleet import keys, messages
 from fleet.conf import ConfigError
 from fleet.geometry import CameraModel, Pose
+from fleet.report import Region, Report
 
 
 def test_keys_construct_and_parse():
@@ -38,7 +38,8 @@ def test_messages_round_trip_with_arrays():
         (640, 480),
         "orb",
     )
-    report = Report(status="ok", regions=[Region("cluster", (1, 2, 30, 40), 0.9)], delta=0.5)
+    region = Region(kind="added", source="cluster", bbox=(1, 2, 30, 40), score=0.9)
+    report = Report(status="ok", regions=[region], delta=0.5)
     msg = messages.AnomalyReport(
         robot_id="r1", camera="front", stamp=1.5, seq=7, detector_id="d0", report=report,
         camera_pose=Pose((1, 2, 3)), intrinsics=CameraModel(640, 480, 500, 500, 320, 240),
@@ -69,3 +70,52 @@ def test_attachment_round_trip():
     assert (a.seq, a.stamp_ns, a.source) == (42, 123, "r1")
     assert messages.read_attachment(b"junk") is None
     assert messages.read_attachment(None) is None
+
+
+def test_schema_1_reports_are_read_in_the_new_region_vocabulary():
+    """A report from a schema-1 build (one region ``kind``) decodes as kind = what changed + source."""
+    import msgspec
+
+    old = {"type": "anomalies", "robot_id": "r1", "camera": "front", "stamp": 1.5, "seq": 7, "detector_id": "d0",
+           "schema": 1, "report": {"status": "ok", "regions": [
+               {"kind": k, "bbox": [1, 2, 30, 40], "score": 0.9, "label": "box" if k == "segment" else None}
+               for k in ("segment", "cluster", "missing")]}}
+    msg = messages.decode(msgspec.msgpack.encode(old), messages.AnomalyReport)
+    assert [(r.kind, r.source) for r in msg.report.regions] == [
+        ("added", "segment"), ("added", "cluster"), ("missing", "unknown")]
+    assert msg.report.regions[0].label == "box" and msg.report.regions[2].bbox == (1, 2, 30, 40)
+    assert (msg.robot_id, msg.seq) == ("r1", 7)
+    # once read it is a current message: re-encoded, it says so and round-trips
+    assert msg.schema == messages.SCHEMA_VERSION == 2
+    assert messages.decode(messages.encode(msg), messages.AnomalyReport) == msg
+    # a schema-2 report with an old word is malformed, not silently reinterpreted
+    old["schema"] = 2
+    with pytest.raises(messages.MessageError, match="kind"):
+        messages.decode(msgspec.msgpack.encode(old), messages.AnomalyReport)
+
+
+def test_region_fields_are_keyword_only():
+    """A call written for schema 1's one-field vocabulary fails instead of putting a box in ``source``."""
+    with pytest.raises(TypeError):
+        Region("cluster", (1, 2, 30, 40), 0.9)  # type: ignore[misc]
+
+
+def test_frame_and_image_convert_one_way_with_clear_errors():
+    from fleet import images
+
+    img = np.random.default_rng(1).integers(0, 255, (12, 16, 3), dtype=np.uint8)
+    for enc in ("raw", "png"):  # lossless
+        f = messages.Frame("r1", "front", 0.0, 0, enc, 16, 12, images.encode(img, enc))
+        np.testing.assert_array_equal(images.frame_image(f), img)
+    jpeg = images.encode(img, "jpeg")
+    assert images.frame_jpeg(messages.Frame("r1", "front", 0.0, 0, "jpeg", 16, 12, jpeg)) == jpeg  # passed through
+    assert images.decode(images.frame_jpeg(messages.Frame("r1", "front", 0.0, 0, "raw", 16, 12, img.tobytes())),
+                         "jpeg").shape == (12, 16, 3)
+    with pytest.raises(images.ImageError, match="not 16×13×3"):
+        images.frame_image(messages.Frame("r1", "front", 0.0, 0, "raw", 16, 13, img.tobytes()))
+    with pytest.raises(images.ImageError, match="frame says 20×12 but the image is 16×12"):
+        images.frame_image(messages.Frame("r1", "front", 0.0, 0, "png", 20, 12, images.encode(img, "png")))
+    with pytest.raises(images.ImageError, match="does not decode"):
+        images.decode(b"\xff\xd8 not a jpeg", "jpeg")
+    with pytest.raises(images.ImageError, match="BGR uint8"):
+        images.encode(img[:, :, 0], "jpeg")

@@ -16,11 +16,11 @@ import pytest
 from test_dataset import STEP_M, make_pairs_dataset, make_runs_dataset
 
 from detector.evaluate import build_jobs, default_conf, evaluate
-from detector.report import Region, Report, cannot_compare
 from fleet.conf import merge_conf
 from fleet.dataset import load_dataset
 from fleet.geometry import Pose
-from store.index import KeyframeIndex
+from fleet.index import KeyframeIndex
+from fleet.report import Region, Report, cannot_compare
 
 
 class DiffDetector:
@@ -54,7 +54,7 @@ class DiffDetector:
         diff = cv2.dilate(diff, np.ones((5, 5)))
         n, _, stats, _ = cv2.connectedComponentsWithStats(diff)
         regions = [
-            Region("segment", (int(x), int(y), int(x + bw), int(y + bh)), 1.0)
+            Region(kind="added", source="segment", bbox=(int(x), int(y), int(x + bw), int(y + bh)), score=1.0)
             for x, y, bw, bh, area in stats[1:n] if area >= 60
         ]
         return Report(status="ok", regions=regions, delta=float(delta or 0), backend="diff", image_size=(w, h),

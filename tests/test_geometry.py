@@ -81,3 +81,14 @@ def test_camera_project_and_ray_agree():
     uv = np.array([[10.0, 20.0], [320.0, 240.0], [600.0, 470.0]])
     rays = cam.ray(uv)
     np.testing.assert_allclose(cam.project(rays * 3.0), uv, atol=1e-9)
+
+
+def test_box_iou_is_one_function_for_one_pair_and_for_matrices():
+    from fleet.geometry import box_iou, iou
+
+    assert iou((0, 0, 10, 10), (5, 0, 15, 10)) == pytest.approx(50 / 150)
+    assert iou((0, 0, 10, 10), (20, 20, 30, 30)) == 0.0
+    assert iou((5, 5, 5, 5), (5, 5, 5, 5)) == 0.0  # empty boxes: no division by zero
+    m = box_iou([(0, 0, 10, 10), (5, 0, 15, 10)], [(0, 0, 10, 10), (0, 0, 20, 10), (40, 40, 50, 50)])
+    assert m.shape == (2, 3)
+    np.testing.assert_allclose(m, [[1.0, 0.5, 0.0], [50 / 150, 0.5, 0.0]])

@@ -3,7 +3,7 @@
 from scipy.spatial.transform import Rotation
 
 from fleet.geometry import OPTICAL_FROM_BASE_FORWARD, Pose
-from store.index import KeyframeIndex
+from fleet.index import KeyframeIndex
 
 
 def cam(x: float, y: float, yaw_deg: float) -> Pose:

@@ -13,9 +13,9 @@ import textwrap
 import pytest
 from mcap.reader import make_reader
 
-from detector.report import Region, Report
 from fleet.geometry import CameraModel, Pose
 from fleet.messages import AnomalyReport, Frame, PoseMsg
+from fleet.report import Region, Report
 from store import mcap_io
 
 MODEL = CameraModel(160, 120, 100.0, 100.0, 80.0, 60.0)
@@ -32,7 +32,8 @@ def _run_messages(robot: str = "r1", n_frames: int = 6) -> list:
 
 
 def _report(stamp: float = 100.33) -> AnomalyReport:
-    region = Region("segment", (10, 20, 50, 60), 0.9, polygon=[(10, 20), (50, 20), (30, 60)], label="box")
+    region = Region(kind="added", source="segment", bbox=(10, 20, 50, 60), score=0.9,
+                    polygon=[(10, 20), (50, 20), (30, 60)], label="box")
     return AnomalyReport("r1", "front", stamp, 1, "det0", Report("ok", regions=[region], image_size=(160, 120)),
                          query_jpeg=b"\xff\xd8query", reference_jpeg=b"\xff\xd8ref")
 
@@ -182,7 +183,7 @@ def test_sigkilled_writer_leaves_a_readable_prefix(tmp_path, caplog):
 
 def test_store_export_writes_a_sim_run_as_the_agent_would_publish_it(tmp_path, capsys):
     from agents import sim
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     cfg = tmp_path / "fleet.toml"
     cfg.write_text(

@@ -10,18 +10,13 @@ import pytest
 
 from detector.features import get_backend
 from detector.pipeline import PRESETS, Pipeline
-from detector.report import Report
 from detector.synth import make_pair
 from fleet.conf import ConfigError
+from fleet.geometry import iou as box_iou
+from fleet.report import Report
 
 SIZE = (320, 240)
 
-
-def box_iou(a, b) -> float:
-    ix = max(0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +44,7 @@ def test_added_object_found_sift(sift_pipe, scene, seed, source):
     r = sift_pipe.compare(p.ref, p.query)
     assert r.status == "ok", r.reason
     iou, kind = _best(r, p.boxes()[0])
-    assert iou >= 0.5 and kind in ("cluster", "segment"), r.regions
+    assert iou >= 0.5 and kind == "added", r.regions
     assert len(r.regions) == 1, r.regions
     assert r.n_inliers > 30 and r.overlap and r.backend == "sift"
     for stage in ("extract", "match", "overlap", "photometric", "regions", "compare", "total"):
@@ -63,7 +58,7 @@ def test_added_object_found_default_backend(learned_pipe):
     r = learned_pipe.compare(p.ref, p.query)
     assert r.status == "ok", r.reason
     iou, kind = _best(r, p.boxes()[0])
-    assert iou >= 0.5 and kind in ("cluster", "segment"), r.regions
+    assert iou >= 0.5 and kind == "added", r.regions
     free = make_pair("none", scene="astronaut", seed=4, size=SIZE)
     r = learned_pipe.compare(free.ref, free.query)
     assert r.status == "ok" and r.regions == [], r.regions
@@ -119,7 +114,7 @@ def test_paper_preset_runs_the_papers_steps():
     r, trace = pipe.compare_traced(p.ref, p.query)
     assert r.status == "ok" and r.n_inliers == r.n_matches  # bbox overlap keeps every match
     assert trace.labels is not None and trace.selected  # segmented, instance rule applied
-    assert {x.kind for x in r.regions} <= {"segment", "cluster"}
+    assert {(x.kind, x.source) for x in r.regions} <= {("added", "segment"), ("added", "cluster")}
     assert max(box_iou(x.bbox, p.boxes()[0]) for x in r.regions) > 0.1
 
 

@@ -197,7 +197,7 @@ def test_bad_input_names_the_problem(site):
 
 def test_export_writes_a_dataset_that_parses(tmp_path):
     from agents.sim.export import export_dataset
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     out = export_dataset("demo", 3, tmp_path / "ds", queries=1, frames=6, mode="pairs", camera=SMALL)
     meta = tomllib.loads((out / "dataset.toml").read_text())
@@ -238,7 +238,7 @@ def test_export_writes_a_dataset_that_parses(tmp_path):
 
 
 def test_second_robot_path_finds_reference_frames(site):
-    from store.index import KeyframeIndex
+    from fleet.index import KeyframeIndex
 
     ref = site.run("reference", camera=SMALL)  # one full loop
     r2 = site.run("query", seed=2, path="second", n_frames=30, camera=SMALL, changes="none", nuisances="mild")

@@ -115,7 +115,7 @@ def export_dataset(site: str, seed: int, out: str | Path, queries: int = 2, fram
 
 
 def _pairs(ref_poses: list[Pose], q_poses: list[Pose], qname: str) -> list[str]:
-    from store.index import KeyframeIndex
+    from fleet.index import KeyframeIndex
 
     index = KeyframeIndex(ref_poses)
     lines = []

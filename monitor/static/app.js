@@ -499,7 +499,7 @@ function renderDetail(d, first) {
     kv("position (map)", pos), kv("estimated by", d.method), kv("sightings", String(d.n_sightings)),
     kv("first seen", `${fmtTime(d.first_stamp)}`), kv("last seen", `${fmtTime(d.last_stamp)} (${fmtAgo(d.last_seen)})`),
     kv("robots", d.robots.join(", ") || "–"), kv("cameras", d.cameras.join(", ") || "–"),
-    kv("detector region kinds", d.region_kinds.join(", ")));
+    kv("found by", d.sources.join(", ")));
   $("#d-count").textContent = d.n_sightings > d.sightings.length ? `(latest ${d.sightings.length} of ${d.n_sightings})` : `(${d.sightings.length})`;
   const box = $("#d-sightings");
   box.replaceChildren();
@@ -512,7 +512,7 @@ function renderDetail(d, first) {
     s.reference_url ? el("img", { src: s.reference_url, alt: "before", loading: "lazy" }) : el("div", { class: "noimg" }),
     s.query_url ? el("img", { src: s.query_url, alt: "after", loading: "lazy" }) : el("div", { class: "noimg" }),
     el("div", {}, el("b", { text: `${s.robot_id} / ${s.camera}` }), el("div", { class: "muted", text: fmtTime(s.stamp) })),
-    el("div", {}, `${s.kind}${s.label ? ` · ${s.label}` : ""} · score ${num(s.score, 2)}`,
+    el("div", {}, `${s.kind} (${s.source})${s.label ? ` · ${s.label}` : ""} · score ${num(s.score, 2)}`,
       el("div", { class: "muted", text: `box ${s.bbox.join(", ")}${s.id === bestId ? " · best view" : ""}` })),
     el("div", { class: "muted", text: s.ground ? `ground (${num(s.ground.x, 1)}, ${num(s.ground.y, 1)})${s.ground.clamped ? " clamped" : ""}` : "no pose" }),
     el("div", { class: "muted", text: s.frame_url ? "full frames ▸" : "frames pruned" }));
