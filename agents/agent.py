@@ -1,9 +1,10 @@
 """Robot agent: publish a robot's camera frames and base poses on the Zenoh bus, from any source.
 
 ``fleetwatch agent --robot r1 --source sim:office:seed=1:kind=query`` (or ``folder:RUN``, ``camera:0``,
-``mcap:FILE``). Frames go to ``keys.image``, poses to ``keys.pose``, each put with
-``messages.attachment(seq, robot_id)``; the agent holds the liveliness token ``keys.robot_alive`` while
-it runs, so detectors and the monitor see robots come and go.
+``mcap:FILE``; ``fleetwatch.commands.agent``). ``main`` publishes any ``fleet.source.Source``. Frames go
+to ``keys.image``, poses to ``keys.pose``, each put with ``messages.attachment(seq, robot_id)``; the agent
+holds the liveliness token ``keys.robot_alive`` while it runs, so detectors and the monitor see robots
+come and go.
 
 Quality of service, and why:
 - frames: reliable, ``express`` (no batching delay), congestion **DROP** by default — a robot must never
@@ -17,21 +18,23 @@ Quality of service, and why:
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-from agents.sources import ImageEvent, PoseEvent, Source, SourceError, open_source
-from fleet import keys, messages
+from agents.sources import open_source
+from fleet import bus, keys, messages
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import FleetConfig, RobotConf
-from fleet.messages import Frame, PoseMsg
+from fleet.messages import PoseMsg
+from fleet.source import CameraSpec, PoseEvent, Source, SourceError, make_frame
+
+SourceOpener = Callable[[str, dict[str, CameraSpec], float], Source]
+"""Opens a source string with the robot's cameras and pose rate (``agents.sources.open_source`` knows the
+robot-side kinds; ``fleetwatch.sources.open_source`` every kind)."""
 
 log = logging.getLogger(__name__)
 
@@ -71,34 +74,6 @@ def check_conf(conf: dict[str, Any]) -> dict[str, Any]:
     return conf
 
 
-def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = 90, png_compression: int = 1) -> bytes:
-    """BGR uint8 H×W×3 → bytes in ``encoding`` (jpeg | png | raw)."""
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected a BGR uint8 H×W×3 image, got {image.dtype} {image.shape}")
-    if encoding == "raw":
-        return np.ascontiguousarray(image).tobytes()
-    import cv2
-
-    if encoding == "jpeg":
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-    elif encoding == "png":
-        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)])
-    else:
-        raise ValueError(f"encoding {encoding!r}: expected jpeg, png or raw")
-    if not ok:
-        raise ValueError(f"OpenCV could not encode a {image.shape} image as {encoding}")
-    return buf.tobytes()
-
-
-def make_frame(ev: ImageEvent, robot_id: str, camera: str, seq: int, stamp: float, conf: dict[str, Any]) -> Frame:
-    """The wire ``Frame`` of an image event; already-encoded data in the wanted encoding is passed as is."""
-    if ev.data is not None and ev.encoding == conf["encoding"]:
-        return Frame(robot_id, camera, stamp, seq, ev.encoding, ev.width, ev.height, ev.data)
-    img = ev.bgr()
-    data = encode_image(img, conf["encoding"], conf["jpeg_quality"], conf["png_compression"])
-    return Frame(robot_id, camera, stamp, seq, conf["encoding"], int(img.shape[1]), int(img.shape[0]), data)
-
-
 class _Throttle:
     """Keep a camera at its configured rate (in source time): a 30 Hz camera feeds a 5 Hz robot."""
 
@@ -127,32 +102,27 @@ def camera_map(source: Source, robot: RobotConf, seen: str) -> str:
                       f"have (cameras: {names}); name it with :camera=NAME")
 
 
-def robot_cameras(robot: RobotConf) -> dict[str, tuple[Any, Any, float]]:
+def robot_cameras(robot: RobotConf) -> dict[str, CameraSpec]:
     return {c.name: (c.intrinsics, c.extrinsics, c.rate_hz) for c in robot.cameras}
 
 
-def session_config(conf: FleetConfig, connect: list[str] | None = None):
-    """Client of the fleet's router(s), or of ``connect`` when given (``--connect``)."""
-    from fleet import bus
-
-    if connect:
-        return bus.zenoh_config(conf.bus, mode="client", listen=[], connect=connect)
-    return bus.client_of(conf.bus)
-
-
 def main(conf: FleetConfig, robot_id: str, source: str | Source, *, agent_conf: dict[str, Any] | None = None,
-         connect: list[str] | None = None, duration: float | None = None,
+         connect: Sequence[str] | None = None, listen: Sequence[str] | None = None,
+         opener: SourceOpener | None = None, duration: float | None = None,
          stop_event: threading.Event | Any = None) -> AgentCounts:
-    """Publish ``source`` as robot ``robot_id`` until it ends, ``duration`` passes or ``stop_event`` is set."""
-    import zenoh
+    """Publish ``source`` as robot ``robot_id`` until it ends, ``duration`` passes or ``stop_event`` is set.
 
-    from fleet import bus
+    A source string is opened with ``opener`` (default ``agents.sources.open_source``); the source is
+    checked against the robot's cameras *before* the bus is joined (``bus.join`` with ``connect`` /
+    ``listen``), so a bad source is a ``SourceError`` even with no router running; it is closed at the end.
+    """
+    import zenoh
 
     aconf = check_conf(merge_conf(default_conf, agent_conf, "agent"))
     robot = conf.robot(robot_id)
     stop = stop_event if stop_event is not None else threading.Event()
-    src = source if isinstance(source, Source) else open_source(
-        source, cameras=robot_cameras(robot), pose_rate_hz=robot.pose_rate_hz)
+    src = source if isinstance(source, Source) else (opener or open_source)(
+        source, robot_cameras(robot), robot.pose_rate_hz)
     try:
         if aconf["loop"] and src.live:
             raise SourceError(f"source {src.spec!r} is live and cannot be looped")
@@ -165,7 +135,7 @@ def main(conf: FleetConfig, robot_id: str, source: str | Source, *, agent_conf: 
     cc = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
     counts = AgentCounts()
     enc = zenoh.Encoding(bus.MSGPACK)
-    with src, bus.open_session(session_config(conf, connect)) as session:
+    with src, bus.join(conf.bus, connect=connect, listen=listen) as session:
         token = session.liveliness().declare_token(keys.robot_alive(conf.site, robot_id))
         pose_pub = session.declare_publisher(
             keys.pose(conf.site, robot_id), encoding=enc, congestion_control=cc[aconf["pose_congestion"]],
@@ -244,8 +214,9 @@ def _publish(src: Source, robot: RobotConf, aconf: dict[str, Any], pose_pub: Any
                 continue
             seq = frame_seq.get(cam, 0)
             try:
-                frame = make_frame(ev, robot_id, cam, seq, stamp, aconf)
-            except (ValueError, SourceError) as e:
+                frame = make_frame(ev, robot_id, cam, seq, stamp, encoding=aconf["encoding"],
+                                   jpeg_quality=aconf["jpeg_quality"], png_compression=aconf["png_compression"])
+            except ValueError as e:  # SourceError and ImageError are ValueErrors
                 log.warning("agent %s: skipping frame of %s: %s", robot_id, cam, e)
                 counts.skipped += 1
                 continue
@@ -270,47 +241,3 @@ def _put(pub: Any, data: bytes, seq: int, robot_id: str, counts: AgentCounts) ->
         counts.errors += 1
         log.warning("agent %s: put failed: %s", robot_id, e)
         return False
-
-
-# --- CLI -------------------------------------------------------------------------------------------------
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--robot", required=True, help="robot id (as in fleet.toml)")
-    parser.add_argument("--source", required=True,
-                        help="sim:SITE[:seed=N][:kind=reference|query] | folder:RUN_DIR | camera:INDEX|URL"
-                             "[:poses=TUM] | mcap:FILE")
-    parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
-    parser.add_argument("--rate-scale", type=float, default=None, help="play the source X times real time")
-    parser.add_argument("--loop", action="store_true", help="restart the source at its end")
-    parser.add_argument("--encoding", choices=("jpeg", "png", "raw"), default=None, help="frame encoding (jpeg)")
-    parser.add_argument("--jpeg-quality", type=int, default=None, help="JPEG quality (90)")
-    parser.add_argument("--frame-congestion", choices=("drop", "block"), default=None,
-                        help="drop (default: never stall the robot) or block (lose nothing)")
-    parser.add_argument("--connect", action="append", default=None, metavar="EP",
-                        help="router endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after S seconds")
-    parser.add_argument("--wait-subscribers", type=float, default=None, metavar="S",
-                        help="wait up to S seconds for a subscriber before publishing")
-
-
-def run(args: argparse.Namespace) -> int:
-    from fleet import config, procs
-
-    conf = config.load(args.config)
-    user = {k: v for k, v in {
-        "rate_scale": args.rate_scale, "encoding": args.encoding, "jpeg_quality": args.jpeg_quality,
-        "frame_congestion": args.frame_congestion, "wait_subscribers_s": args.wait_subscribers,
-        "loop": args.loop or None,
-    }.items() if v is not None}
-    try:
-        with procs.stop_on_signals() as stop:
-            main(conf, args.robot, args.source, agent_conf=user, connect=args.connect, duration=args.duration,
-                 stop_event=stop)
-    except SourceError as e:
-        print(f"fleetwatch agent: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:  # zenoh.ZError has no stable import path before zenoh is loaded
-        if type(e).__name__ == "ZError":
-            print(f"fleetwatch agent: cannot join the bus: {e}", file=sys.stderr)
-            return 1
-        raise
-    return 0

@@ -1,142 +1,25 @@
-"""Where a robot agent's frames and poses come from: one time-ordered event stream per source.
+"""The robot-side sources: the simulator, a run directory, a camera or video file.
 
-Source strings (``kind:argument[:key=value]...``)::
-
-    sim:SITE[:seed=N][:kind=reference|query][:run=N][:path=main|second][:frames=N|:duration=S]
-        [:nuisances=none|mild|hard][:changes=none]           the simulator (``agents.sim``): site seed,
-                                                             run seed, route, length, difficulty
-    folder:RUN_DIR[:camera=NAME]                             a run directory (docs/dataset.md)
-    camera:INDEX|URL|VIDEO[:poses=TUM_FILE][:camera=NAME]    a camera or video file (cv2.VideoCapture)
-    mcap:FILE.mcap[:robot=ID]                                a fleetwatch recording
-
-Every source yields ``PoseEvent`` and ``ImageEvent`` in stamp order, stamps in the *source's* clock
-(seconds); the agent maps them onto the wall clock and paces publishing. Why one stream rather than two
-iterators: poses (lidar odometry, ~20 Hz) and frames (~5 Hz) must interleave exactly as they happened,
-or a detector interpolating the camera pose would see a frame before the poses that bracket it.
+Each implements ``fleet.source.Source`` (one time-ordered stream of ``PoseEvent`` and ``ImageEvent``);
+the source-string grammar is in ``fleet.source``. ``mcap:`` recordings are read by the store
+(``store.mcap_source``); ``fleetwatch.sources.open_source`` opens every kind.
 """
 
 from __future__ import annotations
 
 import heapq
 import logging
-import re
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from fleet.geometry import StampedPose
+from fleet.source import CameraSpec, Event, ImageEvent, PoseEvent, Source, SourceError, parse_source
 
-from fleet.geometry import CameraModel, Pose, StampedPose
+__all__ = ["CameraSource", "FolderSource", "SimSource", "open_source", "prefetched"]
 
 log = logging.getLogger(__name__)
-
-KINDS = ("sim", "folder", "camera", "mcap")
-
-
-class SourceError(ValueError):
-    """A source string or source that cannot be used; the message says what is wrong and what is valid."""
-
-
-@dataclass(frozen=True)
-class PoseEvent:
-    """A pose of the robot base in the map at ``stamp`` (source clock, seconds)."""
-
-    stamp: float
-    pose: Pose
-
-
-@dataclass(frozen=True, eq=False)
-class ImageEvent:
-    """One camera image: either decoded (``image``, BGR uint8 H×W×3) or already encoded (``data``)."""
-
-    stamp: float
-    camera: str
-    image: np.ndarray | None = None
-    encoding: str | None = None  # of ``data``: jpeg | png | raw
-    data: bytes | None = None
-    width: int = 0
-    height: int = 0
-
-    def bgr(self) -> np.ndarray:
-        """The image as BGR uint8, decoding ``data`` if needed (``SourceError`` when it does not decode)."""
-        if self.image is not None:
-            return self.image
-        if self.encoding == "raw":
-            return np.frombuffer(self.data or b"", np.uint8).reshape(self.height, self.width, 3)
-        import cv2
-
-        img = cv2.imdecode(np.frombuffer(self.data or b"", np.uint8), cv2.IMREAD_COLOR)
-        if img is None:
-            raise SourceError(f"frame of camera {self.camera!r} at {self.stamp:.3f} does not decode as {self.encoding}")
-        return img
-
-
-Event = PoseEvent | ImageEvent
-
-
-@dataclass
-class SourceSpec:
-    kind: str
-    arg: str
-    options: dict[str, str] = field(default_factory=dict)
-
-
-_OPTION = re.compile(r"^[A-Za-z_]+=")
-_OPTIONS: dict[str, tuple[str, ...]] = {
-    "sim": ("seed", "kind", "run", "path", "frames", "duration", "nuisances", "changes"),
-    "folder": ("camera",),
-    "camera": ("poses", "camera"),
-    "mcap": ("robot",),
-}
-
-
-def parse_source(spec: str) -> SourceSpec:
-    """Split ``kind:arg[:k=v]...``; trailing ``k=v`` chunks are options (so URLs with ``:`` survive)."""
-    kind, sep, rest = str(spec).partition(":")
-    if not sep or kind not in KINDS or not rest:
-        raise SourceError(
-            f"source {spec!r}: expected KIND:ARG with KIND one of {', '.join(KINDS)} "
-            "(e.g. sim:office:seed=1, folder:runs/ref, camera:0, mcap:run.mcap)"
-        )
-    chunks = rest.split(":")
-    options: dict[str, str] = {}
-    while len(chunks) > 1 and _OPTION.match(chunks[-1]):
-        k, _, v = chunks.pop().partition("=")
-        if k not in _OPTIONS[kind]:
-            raise SourceError(f"source {spec!r}: unknown option {k!r} for {kind} (valid: {', '.join(_OPTIONS[kind])})")
-        options[k] = v
-    arg = ":".join(chunks)
-    if not arg:
-        raise SourceError(f"source {spec!r}: missing the {kind} argument")
-    return SourceSpec(kind, arg, options)
-
-
-class Source:
-    """A stream of events. ``cameras`` maps camera name → (intrinsics, extrinsics) where the source knows
-    them (else the agent takes them from ``fleet.toml``). ``live``: events arrive in real time and cannot
-    be replayed (a camera), so the agent must not loop it."""
-
-    live = False
-
-    def __init__(self, spec: str) -> None:
-        self.spec = spec
-        self.cameras: dict[str, tuple[CameraModel, Pose]] = {}
-
-    def events(self) -> Iterator[Event]:
-        """One pass over the source, in stamp order; call again to loop (non-live sources)."""
-        raise NotImplementedError
-
-    def close(self) -> None:
-        """Release devices and files."""
-
-    def __enter__(self) -> Source:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 def _merge(poses: list[StampedPose], frames: Iterator[ImageEvent]) -> Iterator[Event]:
     """Interleave poses and frames by stamp; at equal stamps the pose comes first."""
@@ -229,43 +112,6 @@ class FolderSource(Source):
         return _merge(self.run.poses, self._frames())
 
 
-class McapSource(Source):
-    """A fleetwatch recording: frames keep their encoded bytes (no re-encoding when encodings agree)."""
-
-    def __init__(self, spec: str, path: str, robot: str | None = None) -> None:
-        super().__init__(spec)
-        from store import mcap_io
-
-        if not Path(path).is_file():
-            raise SourceError(f"source {spec!r}: recording {path} does not exist")
-        try:
-            robots = sorted({r for kind, r, _ in mcap_io.wire_channels(path) if kind in ("pose", "frame")})
-            infos = mcap_io.read_camera_info(path)
-        except mcap_io.McapFormatError as e:
-            raise SourceError(f"source {spec!r}: {e}") from e
-        if not robots:
-            raise SourceError(f"source {spec!r}: {path} holds no frames or poses")
-        if robot is None:
-            if len(robots) > 1:
-                raise SourceError(f"source {spec!r}: {path} holds robots {robots}; pick one with :robot=ID")
-            robot = robots[0]
-        elif robot not in robots:
-            raise SourceError(f"source {spec!r}: robot {robot!r} is not in {path} (robots: {robots})")
-        self.path, self.robot = path, robot
-        self.cameras = {cam: v for (r, cam), v in infos.items() if r == robot}
-
-    def events(self) -> Iterator[Event]:
-        from fleet.messages import Frame, PoseMsg
-        from store import mcap_io
-
-        for msg in mcap_io.read_messages(self.path, robots=[self.robot]):
-            if isinstance(msg, PoseMsg):
-                yield PoseEvent(msg.stamp, msg.pose)
-            elif isinstance(msg, Frame):
-                yield ImageEvent(msg.stamp, msg.camera, encoding=msg.encoding, data=msg.data,
-                                 width=msg.width, height=msg.height)
-
-
 class CameraSource(Source):
     """A live camera (device index or stream URL), or a video file; poses from an optional TUM file.
 
@@ -353,8 +199,7 @@ class SimSource(Source):
     def __init__(self, spec: str, site: str, seed: int = 0, kind: str = "query", *, run_seed: int = 0,
                  path: str = "main", n_frames: int | None = None, duration: float | None = None,
                  nuisances: str | None = None, changes: str | None = None,
-                 cameras: dict[str, tuple[CameraModel, Pose, float]] | None = None,
-                 pose_rate_hz: float = 20.0) -> None:
+                 cameras: dict[str, CameraSpec] | None = None, pose_rate_hz: float = 20.0) -> None:
         super().__init__(spec)
         if kind not in ("reference", "query"):
             raise SourceError(f"source {spec!r}: kind {kind!r}; expected reference or query")
@@ -391,16 +236,17 @@ class SimSource(Source):
         return _merge(self.poses, prefetched(frames))
 
 
-def open_source(spec: str, cameras: dict[str, tuple[CameraModel, Pose, float]] | None = None,
-                pose_rate_hz: float = 20.0) -> Source:
-    """Open a source string. ``cameras`` (name → intrinsics, extrinsics, rate) is the robot's config,
-    used by the simulator to render what the real robot's cameras would see."""
+def open_source(spec: str, cameras: dict[str, CameraSpec] | None = None, pose_rate_hz: float = 20.0) -> Source:
+    """Open a ``sim:``, ``folder:`` or ``camera:`` source string. ``cameras`` (name → intrinsics,
+    extrinsics, rate) is the robot's config, used by the simulator to render what the real robot's
+    cameras would see."""
     s = parse_source(spec)
     o = s.options
     if s.kind == "folder":
         return FolderSource(spec, s.arg, camera=o.get("camera"))
     if s.kind == "mcap":
-        return McapSource(spec, s.arg, robot=o.get("robot"))
+        raise SourceError(f"source {spec!r}: recordings are read by the store (store.mcap_source); open it "
+                          "with fleetwatch.sources.open_source, as `fleetwatch agent` does")
     if s.kind == "camera":
         if "poses" in o and not Path(o["poses"]).is_file():
             raise SourceError(f"source {spec!r}: pose file {o['poses']} does not exist")

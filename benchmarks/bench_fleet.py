@@ -53,7 +53,7 @@ def fleet_conf(endpoint: str, n_robots: int, backend: str):
 
 
 def sim_runs(conf, seconds: float | None) -> tuple[Path, Path]:
-    from store.record import write_sim_run
+    from fleetwatch.sources import write_sim_run
 
     root = conf.path(conf.store.root)
     cams = list(conf.robots[0].cameras)
@@ -157,7 +157,8 @@ def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, 
     import msgspec
 
     from detector import service
-    from fleet import bus, keys, messages, procs
+    from fleet import bus, keys, messages
+    from fleetwatch import procs
 
     if threads:
         bconf = dict(conf.detector.backend_conf, threads=threads)
@@ -220,8 +221,8 @@ def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, 
 def store_lookup(n: int = 100_000, queries: int = 2000) -> tuple[float, float]:
     """Median ms of ``KeyframeIndex.query`` and of ``ReferenceStore.answer`` at ``n`` keyframes."""
     from fleet.geometry import OPTICAL_FROM_BASE_FORWARD, Pose
+    from fleet.index import KeyframeIndex
     from fleet.messages import ReferenceQuery
-    from store.index import KeyframeIndex
     from store.serve import ReferenceStore, RefFrame
 
     rng = np.random.default_rng(0)
@@ -267,21 +268,22 @@ def main() -> int:
     rows.append(("store lookup, 100 k keyframes: KeyframeIndex.query / ReferenceStore.answer (median)",
                  f"{t_idx:.3f} ms / {t_ans:.3f} ms", "≤ 1 ms"))
     if not args.quick:
-        from fleet import bus, procs
-        from fleet.config import BusConf
-        from store import serve
-
-        port = bus.free_port()
-        ep = f"tcp/127.0.0.1:{port}"
         import os
+
+        from fleet import bus
+        from fleet.config import BusConf
+        from fleetwatch import procs
+        from store import serve
 
         cores = os.cpu_count() or 1
         counts = [int(x) for x in args.robots.split(",")]
         nmax = max(counts + [12])
-        conf = fleet_conf(ep, nmax, args.backend)
-        clean, query = sim_runs(conf, None)
-        frames, poses = load_query(query)
-        with bus.open_session(bus.zenoh_config(BusConf(mode="router", listen=[ep]))):
+        # a router on a port the system picks (bound, not probed); the fleet joins the one it reports
+        with bus.open_router(BusConf(mode="router", listen=["tcp/127.0.0.1:0"])) as router:
+            ep = bus.bound_endpoints(router)[0]
+            conf = fleet_conf(ep, nmax, args.backend)
+            clean, query = sim_runs(conf, None)
+            frames, poses = load_query(query)
             ready = procs.SPAWN.Event()
             st = procs.spawn(serve.main, conf, [str(clean)], name="store", ready_event=ready)
             try:

@@ -171,25 +171,27 @@ def main() -> None:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: interrupted.set())
     tmp = Path(tempfile.mkdtemp(prefix="bench_monitor_"))
-    rport, hport = bus.free_port(), bus.free_port()
-    conf = FleetConfig(
-        site=SITE,
-        robots=[RobotConf(f"r{r}", [CameraConf("front", syn.INTRINSICS, syn.EXTRINSICS)]) for r in range(args.robots)],
-        bus=BusConf(mode="router", listen=[f"tcp/127.0.0.1:{rport}"]),
-        monitor=MonitorConf(port=hport, database=str(tmp / "monitor.sqlite")),
-    )
     print(f"precomputing reports for {args.robots} robots …", flush=True)
     frames = 60
     reports = precompute(args.robots, frames)
     ctx = mp.get_context("spawn")
-    with bus.open_session(bus.zenoh_config(conf.bus)) as s:
+    # the router and the page on ports the system picks (bound, not probed), read back from each
+    with bus.open_router(BusConf(mode="router", listen=["tcp/127.0.0.1:0"])) as s:
+        conf = FleetConfig(
+            site=SITE,
+            robots=[RobotConf(f"r{r}", [CameraConf("front", syn.INTRINSICS, syn.EXTRINSICS)])
+                    for r in range(args.robots)],
+            bus=BusConf(mode="router", listen=bus.bound_endpoints(s)),
+            monitor=MonitorConf(port=0, database=str(tmp / "monitor.sqlite")),
+        )
         tokens = [s.liveliness().declare_token(keys.robot_alive(SITE, f"r{r}")) for r in range(args.robots)]
-        stop, ready = ctx.Event(), ctx.Event()
-        proc = ctx.Process(target=server.main, args=(conf, stop, ready), daemon=True)
+        stop, ready, url_out = ctx.Event(), ctx.Event(), ctx.Queue(1)
+        proc = ctx.Process(target=server.main, args=(conf, stop, ready), kwargs={"url_out": url_out}, daemon=True)
         proc.start()
         if not ready.wait(60):
             raise SystemExit("monitor did not start")
-        url = f"http://127.0.0.1:{hport}"
+        url = url_out.get(timeout=5).rstrip("/")
+        hport = int(url.rsplit(":", 1)[1])
         timer = SseTimer("127.0.0.1", hport)
         timer.start()
         time.sleep(0.5)

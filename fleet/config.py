@@ -74,7 +74,7 @@ class DetectorConf(msgspec.Struct, forbid_unknown_fields=True):
 
 class MonitorConf(msgspec.Struct, forbid_unknown_fields=True):
     host: str = "127.0.0.1"
-    port: int = 8765
+    port: int = 8765  # 0: any free port (the monitor logs the URL it serves)
     database: str = "monitor.sqlite"
     merge_radius_m: float = 1.0
     settings: dict[str, Any] = {}  # monitor.server.default_conf overrides (keep_images, max_range_m, ...)
@@ -148,8 +148,8 @@ def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
             raise ConfigError(f"{source}: {name} = {v!r}; expected a positive number")
     if isinstance(cfg.detector.delta, float) and not 0.0 <= cfg.detector.delta < 1.0:
         raise ConfigError(f"{source}: detector.delta = {cfg.detector.delta!r}; expected 0 ≤ Δ < 1")
-    if not 0 < cfg.monitor.port < 65536:
-        raise ConfigError(f"{source}: monitor.port = {cfg.monitor.port!r}; expected 1..65535")
+    if not 0 <= cfg.monitor.port < 65536:
+        raise ConfigError(f"{source}: monitor.port = {cfg.monitor.port!r}; expected 1..65535 (0: any free port)")
     for r in cfg.detector.robots:
         if r not in seen:
             raise ConfigError(f"{source}: detector.robots names {r!r}, which is not among robots {sorted(seen)}")

@@ -8,26 +8,30 @@ stream and the static page (``monitor/static``). The API is documented in ``docs
 
 from __future__ import annotations
 
-import argparse
 import collections
+import contextlib
 import json
 import logging
 import math
 import queue
-import signal
-import sys
 import threading
 import time
+from collections.abc import Sequence
 from datetime import datetime
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
 from fleet.conf import ConfigError, merge_conf
 from monitor import incidents as inc_mod
-from monitor.db import ACTIONS, KINDS, STATES, Conflict, Database, DatabaseError, NotFound
+from monitor.db import ACTIONS, KINDS, STATES, Conflict, Database, NotFound
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from fleet.config import FleetConfig
 
 log = logging.getLogger(__name__)
 
@@ -648,34 +652,25 @@ def monitor_conf(conf, overrides: dict[str, Any] | None = None) -> dict[str, Any
     return merged
 
 
-def _session_config(conf):
-    """Join the fleet's bus: as a client of its router(s), or as a peer that connects to the listed peers."""
-    from fleet import bus
+def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
+         overrides: dict[str, Any] | None = None, *, session: zenoh.Session | None = None,
+         connect: Sequence[str] | None = None, listen: Sequence[str] | None = None, url_out: Any = None) -> None:
+    """Run the monitor until ``stop_event`` is set.
 
-    b = conf.bus
-    if b.mode == "router":
-        return bus.client_of(b)
-    if b.mode == "client":
-        return bus.zenoh_config(b)
-    return bus.zenoh_config(b, listen=["tcp/127.0.0.1:0"], connect=list(b.connect) or list(b.listen))
-
-
-def main(conf, stop_event=None, ready=None, overrides: dict[str, Any] | None = None) -> None:
-    """Run the monitor until ``stop_event`` is set (or SIGINT/SIGTERM when run in the main thread).
-
-    ``conf`` is a ``FleetConfig``; ``ready`` (anything with ``.set()``) is set once the page is served and
-    the subscribers are declared. Raises ``DatabaseError`` / ``MonitorError`` when it cannot start.
+    ``ready_event`` (anything with ``.set()``) is set once the page is served and the subscribers are
+    declared; before that, ``url_out`` (anything with ``.put()``, e.g. a queue) gets the page's URL — the
+    real port when ``[monitor] port`` is 0 (the system picks a free one). A given ``session`` is used as is
+    (not closed); otherwise the bus is joined (``bus.join`` with ``connect`` / ``listen``) once the
+    database and the port are open, and left at the end. Raises ``DatabaseError`` / ``MonitorError`` when
+    it cannot start. Signals are the caller's (``fleetwatch monitor`` turns SIGINT/SIGTERM into the stop event).
     """
     import zenoh
 
-    from fleet import keys
+    from fleet import bus, keys
 
     mconf = monitor_conf(conf, overrides)
     log.info("monitor settings: %s", json.dumps(mconf, sort_keys=True))
     stop = stop_event if stop_event is not None else threading.Event()
-    if stop_event is None and threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
 
     db = Database.open(mconf["database"])
     try:
@@ -687,14 +682,14 @@ def main(conf, stop_event=None, ready=None, overrides: dict[str, Any] | None = N
         except OSError as e:
             raise MonitorError(f"cannot serve on {mconf['host']}:{mconf['port']} ({e.strerror}); is another "
                                "monitor running? choose another --port") from e
+        port = httpd.server_address[1]
+        url = f"http://{mconf['host']}:{port}/"
         try:
-            zconf = _session_config(conf)
-            try:
-                session = zenoh.open(zconf)
-            except Exception as e:  # zenoh raises ZError; its type is not exported stably
-                raise MonitorError(f"cannot join the bus ({e}); is the router ({conf.bus.listen or conf.bus.connect})"
-                                   " running (`fleetwatch up` starts one)?") from e
-            with session:
+            with contextlib.ExitStack() as stack:
+                try:
+                    session = stack.enter_context(bus.joined(conf.bus, session, connect=connect, listen=listen))
+                except bus.BusError as e:
+                    raise MonitorError(str(e)) from e
                 mon.start()
                 site = conf.site
 
@@ -721,10 +716,11 @@ def main(conf, stop_event=None, ready=None, overrides: dict[str, Any] | None = N
                 http_thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
                                                name="monitor-http", daemon=True)
                 http_thread.start()
-                log.info("monitor at http://%s:%d/ (database %s, site %s)", mconf["host"], mconf["port"],
-                         mconf["database"], site)
-                if ready is not None:
-                    ready.set()
+                log.info("monitor at %s (database %s, site %s)", url, mconf["database"], site)
+                if url_out is not None:
+                    url_out.put(url)
+                if ready_event is not None:
+                    ready_event.set()
                 try:
                     while not stop.wait(0.5):
                         pass
@@ -742,32 +738,3 @@ def main(conf, stop_event=None, ready=None, overrides: dict[str, Any] | None = N
     finally:
         db.close()
     log.info("monitor stopped")
-
-
-# ------------------------------------------------------------------------------------------ CLI
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
-    parser.add_argument("--host", help="address to serve on (default: [monitor] host)")
-    parser.add_argument("--port", type=int, help="port to serve on (default: [monitor] port)")
-    parser.add_argument("--db", help="SQLite database file (default: [monitor] database)")
-
-
-def run(args: argparse.Namespace) -> int:
-    import msgspec
-
-    from fleet import config
-
-    conf = config.load(args.config)
-    m = conf.monitor
-    if args.port is not None and not 0 < args.port < 65536:
-        raise ConfigError(f"--port {args.port}; expected 1..65535")
-    m = msgspec.structs.replace(
-        m, host=args.host or m.host, port=args.port if args.port is not None else m.port,
-        database=str(Path(args.db).resolve()) if args.db else m.database)
-    conf = msgspec.structs.replace(conf, monitor=m)
-    try:
-        main(conf)
-    except (DatabaseError, MonitorError) as e:
-        print(f"fleetwatch monitor: {e}", file=sys.stderr)
-        return 1
-    return 0

@@ -7,8 +7,9 @@
   (or replay a file, which always blocks): a subscriber cannot undo a drop at the publisher.
 - ``record_anomalies(session, writer, site, stop_event)`` — used by the store service: every report of
   the site, with its regions as Foxglove image annotations over the query image it carries.
-- ``write_sim_run(path, ...)`` — ``fleetwatch store export``: a simulated pass straight to MCAP, no bus
-  (``fleetwatch up`` uses it for the first-start clean run).
+- ``write_run(path, source, ...)`` — any ``fleet.source.Source`` straight to MCAP, no bus (``fleetwatch
+  store export`` and ``fleetwatch up``'s first-start clean run pass it the simulator; the store never
+  imports the simulator, it only reads the source interface).
 
 Zenoh callbacks run on Zenoh's threads; they only enqueue. One writer thread (the caller's) writes, so the
 MCAP writer needs no lock and a slow disk never blocks Zenoh's receive threads for long.
@@ -20,15 +21,19 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from fleet import keys, messages
+from fleet import bus, keys, messages
 from fleet.config import CameraConf, FleetConfig
 from fleet.messages import AnomalyReport, Frame, PoseMsg
+from fleet.source import ImageEvent, Source, make_frame
 from store.mcap_io import RunWriter
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -110,17 +115,17 @@ def _enqueue(q: queue.Queue):
     return callback
 
 
-def record(conf: FleetConfig, robot_id: str, out: str | Path, *, connect: list[str] | None = None,
+def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.Session | None = None,
+           connect: Sequence[str] | None = None, listen: Sequence[str] | None = None,
            duration: float | None = None, stop_event: threading.Event | Any = None,
            ready_event: threading.Event | Any = None, flush_s: float = 1.0, views: bool = True) -> RecordCounts:
     """Record robot ``robot_id``'s frames and poses into ``out`` until ``stop_event`` or ``duration``.
 
+    A given ``session`` is used as is (not closed); otherwise the bus is joined (``bus.join`` with
+    ``connect`` / ``listen``) and left.
     ``ready_event`` (optional) is set once the subscription is declared, so a caller can start publishing.
     ``views=False`` leaves out the Foxglove views (half the size; replay and the store need only the wire).
     """
-    from agents.agent import session_config
-    from fleet import bus
-
     robot = conf.robot(robot_id)
     stop = stop_event if stop_event is not None else threading.Event()
     counts = RecordCounts()
@@ -137,8 +142,8 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, connect: list[s
 
     with RunWriter(out, metadata=meta, flush_s=flush_s, views=views) as writer:
         writer.flush()
-        with bus.open_session(session_config(conf, connect)) as session:
-            sub = session.declare_subscriber(keys.robot_all(conf.site, robot_id), _enqueue(q))
+        with bus.joined(conf.bus, session, connect=connect, listen=listen) as sess:
+            sub = sess.declare_subscriber(keys.robot_all(conf.site, robot_id), _enqueue(q))
             log.info("recording robot %s of site %s into %s", robot_id, conf.site, out)
             if ready_event is not None:
                 ready_event.set()
@@ -179,37 +184,28 @@ def record_anomalies(session: Any, writer: RunWriter, site: str, stop_event: thr
     return counts
 
 
-def write_sim_run(path: str | Path, site: str, seed: int, robot_id: str, camera_conf: list[CameraConf],
-                  kind: str = "reference", *, run_seed: int = 0, sim_path: str = "main", n_frames: int | None = None,
-                  duration: float | None = None, pose_rate_hz: float = 20.0, nuisances: str | None = None,
-                  encoding: str = "jpeg", jpeg_quality: int = 90, views: bool = True) -> RecordCounts:
-    """Write one simulated pass of sim site ``site`` (e.g. ``office``) for ``robot_id`` straight to MCAP.
+def write_run(path: str | Path, source: Source, robot_id: str, camera_conf: list[CameraConf], *,
+              metadata: dict[str, str] | None = None, encoding: str = "jpeg", jpeg_quality: int = 90,
+              views: bool = True) -> RecordCounts:
+    """Write one pass of ``source`` as robot ``robot_id`` straight to MCAP (no bus, the source's stamps).
 
-    ``seed`` builds the site, ``run_seed`` the pass (noise, changes); ``sim_path`` is the route ("main",
-    "second"). Frames are encoded exactly as the agent would publish them, so a clean run exported here
-    and one recorded from the bus are interchangeable for the store. Stamps are the simulator's clock.
+    Frames are encoded exactly as the agent would publish them (``fleet.source.make_frame``), so a run
+    written here and one recorded from the bus are interchangeable for the store. The cameras'
+    ``camera_info`` is stamped at the first event, so Foxglove's timeline starts with the run.
     """
-    from agents.agent import default_conf, make_frame
-    from agents.sources import ImageEvent, SimSource
-
-    cams = {c.name: (c.intrinsics, c.extrinsics, c.rate_hz) for c in camera_conf}
-    src = SimSource(f"sim:{site}:seed={seed}:kind={kind}", site, seed=seed, kind=kind, run_seed=run_seed,
-                    path=sim_path, n_frames=n_frames, duration=duration, nuisances=nuisances, cameras=cams,
-                    pose_rate_hz=pose_rate_hz)
-    aconf = dict(default_conf, encoding=encoding, jpeg_quality=jpeg_quality)
     counts = RecordCounts()
     seqs: dict[str, int] = {}
     pose_seq = 0
-    meta = {"robot_id": robot_id, "kind": kind, "sim_site": site, "seed": str(seed), "run_seed": str(run_seed),
-            "path": sim_path}
-    first = min([p.stamp for p in src.poses[:1]] + [float(r.stamps[0]) for r in src.runs.values() if len(r)])
+    meta = {"robot_id": robot_id, **(metadata or {})}
     with RunWriter(path, metadata=meta, views=views) as w:
-        for c in camera_conf:
-            w.write_camera_info(robot_id, c.name, c.intrinsics, c.extrinsics, stamp=first)
-        for ev in src.events():
+        for ev in source.events():
+            if pose_seq == 0 and not seqs:
+                for c in camera_conf:
+                    w.write_camera_info(robot_id, c.name, c.intrinsics, c.extrinsics, stamp=ev.stamp)
             if isinstance(ev, ImageEvent):
                 seq = seqs.get(ev.camera, 0)
-                w.write_frame(make_frame(ev, robot_id, ev.camera, seq, ev.stamp, aconf))
+                w.write_frame(make_frame(ev, robot_id, ev.camera, seq, ev.stamp, encoding=encoding,
+                                         jpeg_quality=jpeg_quality))
                 seqs[ev.camera] = seq + 1
                 counts.frames += 1
                 counts.by_camera[ev.camera] = seq + 1
@@ -217,6 +213,9 @@ def write_sim_run(path: str | Path, site: str, seed: int, robot_id: str, camera_
                 w.write_pose(PoseMsg(robot_id, ev.stamp, pose_seq, ev.pose))
                 pose_seq += 1
                 counts.poses += 1
-    log.info("exported sim %s seed %d (%s) for %s: %d frames, %d poses → %s", site, seed, kind, robot_id,
-             counts.frames, counts.poses, path)
+        if pose_seq == 0 and not seqs:  # an empty source still says which cameras the run was for
+            for c in camera_conf:
+                w.write_camera_info(robot_id, c.name, c.intrinsics, c.extrinsics, stamp=time.time())
+    log.info("wrote %s (%s) for %s: %d frames, %d poses → %s", source.spec, meta, robot_id, counts.frames,
+             counts.poses, path)
     return counts

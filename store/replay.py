@@ -1,17 +1,16 @@
 """Publish an MCAP recording into the bus, with its original timing or as fast as possible.
 
-``fleetwatch replay FILE.mcap [--rate R|max] [--loop] [--as ROBOT]``. Frames, poses and reports go to the
-keys they were recorded from, as the exact bytes recorded (byte-identical to what the robot sent), with
-congestion control BLOCK and reliable delivery, so nothing is dropped: a replay is a test input and must
-be complete. ``--as`` rewrites the robot id in keys and messages (play yesterday's run as a new robot).
-A looped replay re-stamps each further pass past the previous one, so stamps keep increasing.
+``fleetwatch replay FILE.mcap [--rate R|max] [--loop] [--as ROBOT]`` (``fleetwatch.commands.replay``).
+Frames, poses and reports go to the keys they were recorded from, as the exact bytes recorded
+(byte-identical to what the robot sent), with congestion control BLOCK and reliable delivery, so nothing
+is dropped: a replay is a test input and must be complete. ``--as`` rewrites the robot id in keys and
+messages (play yesterday's run as a new robot). A looped replay re-stamps each further pass past the previous
+one, so stamps keep increasing.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 import threading
 import time
 from pathlib import Path
@@ -125,59 +124,3 @@ def replay(session: Any, path: str | Path, site: str, rate: float | None = 1.0, 
             p.undeclare()
     log.info("replayed %d messages from %s (%d undecodable skipped)", sent, path, bad)
     return sent
-
-
-def _rate(text: str) -> float | None:
-    if text == "max":
-        return None
-    try:
-        r = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"rate {text!r}: expected a number or 'max'") from None
-    if not r > 0:
-        raise argparse.ArgumentTypeError(f"rate {text!r}: expected a positive number or 'max'")
-    return r
-
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", help="MCAP recording (fleetwatch store record / store export)")
-    parser.add_argument("--rate", type=_rate, default=1.0, help="speed factor, or 'max' (default 1)")
-    parser.add_argument("--loop", action="store_true", help="start again at the end")
-    parser.add_argument("--as", dest="as_robot", default=None, metavar="ROBOT", help="publish as this robot id")
-    parser.add_argument("--robot", action="append", default=None, help="only this robot of the file (repeatable)")
-    parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
-    parser.add_argument("--connect", action="append", default=None, metavar="EP", help="router endpoint")
-    parser.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
-                        help="wait up to S seconds for subscribers before publishing")
-
-
-def run(args: argparse.Namespace) -> int:
-    from agents.agent import session_config
-    from fleet import bus, config, procs
-
-    conf = config.load(args.config)
-    if not Path(args.file).is_file():
-        print(f"fleetwatch replay: {args.file}: recording does not exist", file=sys.stderr)
-        return 2
-    try:
-        channels = mcap_io.wire_channels(args.file)  # a bad file is an error before joining the bus
-    except mcap_io.McapFormatError as e:
-        print(f"fleetwatch replay: {e}", file=sys.stderr)
-        return 2
-    if not any(kind != "camera_info" for kind, _, _ in channels):
-        print(f"fleetwatch replay: {args.file} holds no frames, poses or reports", file=sys.stderr)
-        return 2
-    try:
-        with procs.stop_on_signals() as stop, bus.open_session(session_config(conf, args.connect)) as session:
-            n = replay(session, args.file, conf.site, args.rate, args.as_robot, args.loop, stop, args.robot,
-                       wait_subscribers_s=args.wait_subscribers)
-    except (mcap_io.McapFormatError, ValueError) as e:
-        print(f"fleetwatch replay: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:
-        if type(e).__name__ == "ZError":
-            print(f"fleetwatch replay: cannot join the bus: {e}", file=sys.stderr)
-            return 1
-        raise
-    log.info("replay done: %d messages", n)
-    return 0

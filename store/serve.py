@@ -22,12 +22,11 @@ What the store does, and why:
 
 from __future__ import annotations
 
-import argparse
+import functools
 import hashlib
 import json
 import logging
 import os
-import sys
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -38,8 +37,11 @@ from typing import Any
 
 import msgspec
 
+from detector.factory import build_pipeline
+from fleet import bus, images
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import FleetConfig
+from fleet.features import Features
 from fleet.geometry import Pose, StampedPose, interpolate
 
 log = logging.getLogger(__name__)
@@ -84,19 +86,10 @@ def _extrinsics(conf: FleetConfig | None, robot_id: str, camera: str) -> Pose | 
 
 def _to_jpeg(frame: Any) -> bytes:
     """References travel as JPEG; a png/raw clean-run frame is re-encoded once at load."""
-    if frame.encoding == "jpeg":
-        return bytes(frame.data)
-    import cv2
-    import numpy as np
-
-    if frame.encoding == "raw":
-        img = np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, 3)
-    else:
-        img = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
-    if not ok:
-        raise StoreError(f"cannot encode frame {frame.robot_id}/{frame.camera}#{frame.seq} as JPEG")
-    return buf.tobytes()
+    try:
+        return images.frame_jpeg(frame, jpeg_quality=92)
+    except images.ImageError as e:
+        raise StoreError(f"frame {frame.robot_id}/{frame.camera}#{frame.seq}: {e}") from e
 
 
 def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: float = 1.0) -> list[RefFrame]:
@@ -141,20 +134,6 @@ def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: 
     return out
 
 
-def build_pipeline(conf: FleetConfig, backend: str | None = None) -> Any:
-    """The detector pipeline for ``backend`` (default: the configured one) with fleet.toml's settings.
-
-    Shared by the store (reference features) and the detector service (query features), so both sides
-    extract features the same way.
-    """
-    from detector.features import get_backend
-    from detector.pipeline import Pipeline
-
-    name = backend or conf.detector.backend
-    backend_conf = conf.backend_conf() if name == conf.detector.backend else None
-    return Pipeline(conf.detector.preset, conf.detector.pipeline or None, get_backend(name, backend_conf))
-
-
 def _fingerprint(pipeline: Any, preset: str, pipeline_conf: dict) -> str:
     be = pipeline.backend
     blob = json.dumps({"backend": be.name, "settings": be.settings(), "preset": preset,
@@ -180,11 +159,11 @@ class ReferenceStore:
 
     def __init__(self, frames: Sequence[RefFrame], conf: FleetConfig, serve_conf: dict[str, Any] | None = None,
                  pipeline_factory: Any = None) -> None:
-        from store.index import KeyframeIndex
+        from fleet.index import KeyframeIndex
 
         self.conf = conf
         self.serve_conf = merge_conf(default_conf, serve_conf, "store serve")
-        self._factory = pipeline_factory or (lambda name: build_pipeline(conf, name))
+        self._factory = pipeline_factory or functools.partial(build_pipeline, conf)
         self.by_camera: dict[str, list[RefFrame]] = {}
         for f in frames:
             self.by_camera.setdefault(f.camera, []).append(f)
@@ -227,8 +206,6 @@ class ReferenceStore:
         if run in st.loaded_runs or not run or not self.serve_conf["cache"]:
             return
         st.loaded_runs.add(run)
-        from detector.features import Features
-
         p = self._cache_path(run, st, "features")
         if p.is_file():
             try:
@@ -262,9 +239,6 @@ class ReferenceStore:
 
     def features(self, name: str, frames: Iterable[RefFrame]) -> list[Any]:
         """Features of ``frames`` for backend ``name``, extracted on first use and cached."""
-        import cv2
-        import numpy as np
-
         st = self.backend(name)
         out = []
         for f in frames:
@@ -272,9 +246,10 @@ class ReferenceStore:
                 self._load_cache(st, f.run)
                 feats = st.features.get(f.keyframe_id)
                 if feats is None:
-                    img = cv2.imdecode(np.frombuffer(f.jpeg, np.uint8), cv2.IMREAD_COLOR)
-                    if img is None:
-                        raise StoreError(f"keyframe {f.keyframe_id}: JPEG does not decode")
+                    try:
+                        img = images.decode(f.jpeg, "jpeg")
+                    except images.ImageError as e:
+                        raise StoreError(f"keyframe {f.keyframe_id}: {e}") from e
                     feats = st.features[f.keyframe_id] = st.pipeline.extract(img)
                     if f.run:
                         st.dirty_runs.add(f.run)
@@ -425,7 +400,7 @@ def _reply_reference(store: ReferenceStore, query: Any) -> None:
 
 
 def _reply_calibration(store: ReferenceStore, query: Any, default_backend: str) -> None:
-    from detector.features import ENCODER
+    from fleet.features import ENCODER
 
     try:
         params: dict[str, str] = {}
@@ -445,11 +420,13 @@ def _reply_calibration(store: ReferenceStore, query: Any, default_backend: str) 
 
 def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event: Any = None, *,
          serve_conf: dict[str, Any] | None = None, ready_event: Any = None, session: Any = None,
+         connect: Sequence[str] | None = None, listen: Sequence[str] | None = None,
          store: ReferenceStore | None = None, pipeline_factory: Any = None) -> int:
     """Serve the clean runs until ``stop_event``; ``ready_event`` is set once queries are answered.
 
     ``runs`` default to ``store.runs`` of the config (relative to ``store.root``). A given ``session`` is
-    used as is (not closed); otherwise a client session to the bus's router(s) is opened and closed.
+    used as is (not closed); otherwise the bus is joined (``bus.join`` with ``connect`` / ``listen``) once
+    the runs are loaded and prepared, and left at the end.
     ``pipeline_factory(backend_name)`` replaces ``build_pipeline`` (tests, benchmarks).
     """
     from fleet import keys
@@ -468,52 +445,31 @@ def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event
         log.info("store stopped while preparing features")
         return 0
     pool = ThreadPoolExecutor(max_workers=int(sconf["workers"]), thread_name_prefix="store-query")
-    own = session is None
-    sess = open_service_session(conf) if own else session
     recorder = None
-    try:
-        site = conf.site
-        qa = sess.declare_queryable(keys.store_reference(site), lambda q: pool.submit(_reply_reference, store, q))
-        qc = sess.declare_queryable(keys.store_calibration(site),
-                                    lambda q: pool.submit(_reply_calibration, store, q, conf.detector.backend))
-        if conf.store.record_anomalies:
-            recorder = _start_recorder(conf, sess)
-        log.info("store serving %d keyframes (%s) on %s", len(store),
-                 ", ".join(f"{c}: {len(v)}" for c, v in store.by_camera.items()), keys.store_reference(site))
-        if ready_event is not None:
-            ready_event.set()
-        while not stop_event.wait(0.2):
-            pass
-        qa.undeclare()
-        qc.undeclare()
-    finally:
-        if recorder is not None:
-            _stop_recorder(recorder)
-        pool.shutdown(wait=True, cancel_futures=True)
-        store.save_cache()
-        if own:
-            sess.close()
+    with bus.joined(conf.bus, session, connect=connect, listen=listen) as sess:
+        try:
+            site = conf.site
+            qa = sess.declare_queryable(keys.store_reference(site),
+                                        lambda q: pool.submit(_reply_reference, store, q))
+            qc = sess.declare_queryable(keys.store_calibration(site),
+                                        lambda q: pool.submit(_reply_calibration, store, q, conf.detector.backend))
+            if conf.store.record_anomalies:
+                recorder = _start_recorder(conf, sess)
+            log.info("store serving %d keyframes (%s) on %s", len(store),
+                     ", ".join(f"{c}: {len(v)}" for c, v in store.by_camera.items()), keys.store_reference(site))
+            if ready_event is not None:
+                ready_event.set()
+            while not stop_event.wait(0.2):
+                pass
+            qa.undeclare()
+            qc.undeclare()
+        finally:
+            if recorder is not None:
+                _stop_recorder(recorder)
+            pool.shutdown(wait=True, cancel_futures=True)
+            store.save_cache()
     log.info("store stopped (%d queries, %d errors)", store.n_queries, store.n_errors)
     return 0
-
-
-def _service_config(conf: FleetConfig) -> Any:
-    """A service joins the bus as a client of the router(s) when the fleet runs a router, else as configured."""
-    from fleet import bus
-
-    return bus.client_of(conf.bus) if conf.bus.mode == "router" else bus.zenoh_config(conf.bus)
-
-
-def open_service_session(conf: FleetConfig) -> Any:
-    """Open a service's session; an unreachable router is a ``ConfigError`` that says what to start."""
-    from fleet import bus
-
-    try:
-        return bus.open_session(_service_config(conf))
-    except Exception as e:  # zenoh raises ZError, whose type is not exported stably
-        where = ", ".join(conf.bus.connect or conf.bus.listen) or "(no endpoint configured)"
-        raise ConfigError(f"cannot join the bus at {where} ({e}); is the router running? "
-                          "`fleetwatch up` starts one") from e
 
 
 class _Recorder:
@@ -553,26 +509,3 @@ def _stop_recorder(handle: _Recorder) -> None:
         handle.close()
     except Exception:  # noqa: BLE001 - shutting down: log, keep closing the rest
         log.exception("closing the anomaly recorder failed")
-
-
-# --- CLI -------------------------------------------------------------------------------------------------
-def configure_serve(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``fleetwatch store serve`` (``store.cli`` adds this sub-command)."""
-    parser.add_argument("--config", default="fleet.toml", help="fleet.toml (default: %(default)s)")
-    parser.add_argument("--run", action="append", default=[], metavar="FILE.mcap",
-                        help="a clean run to serve (repeatable; default: store.runs of the config)")
-    parser.add_argument("--lazy", action="store_true",
-                        help="extract features on first query instead of before serving")
-
-
-def run_serve(args: argparse.Namespace) -> int:
-    from fleet import config
-    from fleet.procs import stop_on_signals
-
-    conf = config.load(args.config)
-    try:
-        with stop_on_signals() as stop:
-            return main(conf, args.run or None, stop, serve_conf={"eager": not args.lazy})
-    except StoreError as e:
-        print(f"fleetwatch store serve: {e}", file=sys.stderr)
-        return 1

@@ -136,7 +136,7 @@ def test_dbscan_eps_from_k_distance_knee():
 
 
 def test_cli_calibrate(tmp_path, frames, capsys):
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     d = tmp_path / "frames"
     d.mkdir()

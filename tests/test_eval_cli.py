@@ -11,12 +11,12 @@ from pathlib import Path
 import pytest
 from test_dataset import make_pairs_dataset, make_runs_dataset
 
-from fleet.cli import main
+from fleetwatch.cli import main
 
 
 def _eval(*args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "fleet.cli", "eval", *args, "--no-progress"],
+    return subprocess.run([sys.executable, "-m", "fleetwatch", "eval", *args, "--no-progress"],
                           capture_output=True, text=True, env=env, timeout=300)
 
 

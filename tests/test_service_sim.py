@@ -19,7 +19,7 @@ def sim_runs(tmp_path_factory):
 
     from agents.sources import SimSource
     from fleet import config
-    from store.record import write_sim_run
+    from fleetwatch.sources import write_sim_run
 
     d = tmp_path_factory.mktemp("sim")
     conf = config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"]), "t", str(d))

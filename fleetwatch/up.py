@@ -3,16 +3,19 @@
 Processes (all children start with ``spawn``: a Zenoh session must never be forked):
 
 - this process: the **router** (a router-mode Zenoh session listening on ``bus.listen``; no ``zenohd``
-  needed) and the console: every anomaly report with regions is printed as it arrives;
+  needed; a ``:0`` port is resolved to the one the system bound, and the children join that) and the
+  console: every anomaly report with regions is printed as it arrives;
 - ``store``: ``store.serve`` with the simulated clean run, written on first start into ``store.root``
-  (``store.record.write_sim_run``), or the runs listed in ``store.runs``;
+  (``fleetwatch.sources.write_sim_run``), or the runs listed in ``store.runs``;
 - ``detector-d1`` (… ``--detectors N``): ``detector.service``; several share the robots by rendezvous
   hashing (more can join from other hosts: ``fleetwatch detect-service --id d3``);
 - ``agent-r1``, ``agent-r2``…: one simulated robot per ``[[robots]]`` entry, patrolling the query pass of
   the simulated site (with injected changes) in a loop — every other robot starts half-way round;
 - ``monitor``: the web page (``monitor.server``) unless ``--no-monitor``.
 
-``--no-robots`` makes this host the hub of a multi-host fleet: router, store, detectors and monitor, with
+``--listen EP`` replaces ``bus.listen`` (where the router listens; a ``:0`` port takes any free one),
+``--connect EP`` replaces ``bus.connect`` (where the services join it). ``--no-robots`` makes this host
+the hub of a multi-host fleet: router, store, detectors and monitor, with
 real robots (``fleetwatch agent``) and more detectors connecting to ``bus.connect`` from other hosts.
 
 Ctrl-C / SIGTERM: the agents stop first (no new frames), then the detector (finishes its frame), the
@@ -29,17 +32,20 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from fleet import messages
 from fleet.conf import ConfigError
 from fleet.config import FleetConfig
+from fleetwatch import args as common
 
 log = logging.getLogger(__name__)
 
 
-def router_conf(conf: FleetConfig) -> FleetConfig:
-    """The config every child uses: ``bus.mode = "router"`` at this process's listen endpoints."""
+def router_conf(conf: FleetConfig, listen: list[str] | None = None) -> FleetConfig:
+    """The config every child uses: ``bus.mode = "router"`` at the router's ``listen`` endpoints (default:
+    ``bus.listen``, else ``tcp/127.0.0.1:7447``)."""
     import msgspec
 
-    listen = [e for e in conf.bus.listen if not e.endswith(":0")] or ["tcp/127.0.0.1:7447"]
+    listen = list(listen or conf.bus.listen) or ["tcp/127.0.0.1:7447"]
     return msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, mode="router", listen=listen))
 
 
@@ -56,7 +62,7 @@ def clean_runs(conf: FleetConfig, sim_site: str, seed: int, duration: float | No
     tag = "-".join(f"{c.name}{c.intrinsics.width}x{c.intrinsics.height}" for c in robot.cameras)
     path = root / f"clean-sim-{sim_site}-seed{seed}-{robot.robot_id}-{tag}.mcap"
     if not path.is_file():
-        from store.record import write_sim_run
+        from fleetwatch.sources import write_sim_run
 
         print(f"first start: simulating a clean run of site {sim_site!r} → {path} …", file=out, flush=True)
         t0 = time.monotonic()
@@ -68,7 +74,7 @@ def clean_runs(conf: FleetConfig, sim_site: str, seed: int, duration: float | No
     return [path]
 
 
-def format_report(rep: Any) -> str | None:
+def format_report(rep: messages.AnomalyReport) -> str | None:
     """One console line per report with regions, or a cannot-compare reason; None for a clean frame."""
     r = rep.report
     if r.status != "ok":
@@ -91,8 +97,6 @@ class _Printer:
         self.reasons: dict[str, int] = {}
 
     def __call__(self, sample: Any) -> None:
-        from fleet import messages
-
         try:
             rep = messages.decode(sample.payload.to_bytes(), messages.AnomalyReport)
         except messages.MessageError as e:
@@ -118,7 +122,8 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
     """Run the local fleet until ``stop_event``, ``duration`` seconds, or a child's death (→ 1)."""
     import importlib.util
 
-    from fleet import bus, keys, procs
+    from fleet import bus, keys
+    from fleetwatch import procs
 
     if not conf.robots:
         raise ConfigError("fleetwatch up needs at least one [[robots]] entry in the config")
@@ -128,7 +133,9 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
     stop_event = stop_event or threading.Event()
     runs = clean_runs(conf, sim_site, seed, clean_duration, out)
     # the router only listens: ``bus.connect`` is where the *clients* (children, other hosts) join it
-    with bus.open_session(bus.zenoh_config(conf.bus, connect=[])) as router:
+    with bus.open_router(conf.bus) as router:
+        if any(e.endswith(":0") for e in conf.bus.listen):  # the children join the port the system bound
+            conf = router_conf(conf, bus.bound_endpoints(router))
         print(f"router listening on {', '.join(conf.bus.listen)} (site {conf.site!r})", file=out, flush=True)
         printer = _Printer(out)
         sub = router.declare_subscriber(keys.all_anomalies(conf.site), printer)
@@ -163,22 +170,25 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
                     from monitor import server
 
                     ready = procs.SPAWN.Event()
-                    children.append(procs.spawn(server.main, conf, name="monitor", ready=ready))
+                    url = procs.SPAWN.Queue(1)
+                    children.append(procs.spawn(server.main, conf, name="monitor", ready_event=ready, url_out=url))
                     reason = _wait_ready(ready, children, stop_event, 60.0, "monitor")
                     if reason == "ready":
-                        print(f"monitor: http://{conf.monitor.host}:{conf.monitor.port}/", file=out, flush=True)
+                        print(f"monitor: {url.get(timeout=5)}", file=out, flush=True)
             if reason == "ready" and not robots:
                 print("no simulated robots (--no-robots): robots join at "
                       f"{', '.join(conf.bus.connect or conf.bus.listen)}; Ctrl-C stops", file=out, flush=True)
                 reason = procs.wait(stop_event, duration, alive=[p for p, _ in children])
             elif reason == "ready":
                 from agents import agent
+                from fleetwatch.sources import open_source
 
                 for i, r in enumerate(conf.robots):  # every other robot starts half-way round the loop
                     path = "main" if i % 2 == 0 else "second"
                     children.append(procs.spawn(agent.main, conf, r.robot_id,
                                                 f"sim:{sim_site}:seed={seed}:kind=query:path={path}",
-                                                name=f"agent-{r.robot_id}", agent_conf={"loop": True}))
+                                                name=f"agent-{r.robot_id}", agent_conf={"loop": True},
+                                                opener=open_source))
                 print(f"robots: {', '.join(r.robot_id for r in conf.robots)} patrolling sim site {sim_site!r}; "
                       "anomalies appear below (Ctrl-C stops)", file=out, flush=True)
                 reason = procs.wait(stop_event, duration, alive=[p for p, _ in children])
@@ -212,7 +222,7 @@ def _wait_ready(ready: Any, children: list, stop_event: Any, timeout: float, wha
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="fleet.toml", help="fleet.toml (default: %(default)s)")
+    common.add_bus_arguments(parser)  # --listen: where the router listens; --connect: where the services join it
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--no-monitor", action="store_true", help="do not start the web monitor")
     parser.add_argument("--sim-site", default="demo", help="simulated site the robots patrol (default: %(default)s)")
@@ -225,8 +235,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleet import config
-    from fleet.procs import stop_on_signals
+    import msgspec
+
+    from fleetwatch.procs import stop_on_signals
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration {args.duration!r}: expected a positive number of seconds")
@@ -234,7 +245,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.sim_site not in SITES:
         raise ConfigError(f"--sim-site {args.sim_site!r}: unknown simulated site (valid: {', '.join(sorted(SITES))})")
-    conf = config.load(args.config)
+    conf = common.load_config(args)
+    conf = msgspec.structs.replace(conf, bus=msgspec.structs.replace(
+        conf.bus, listen=args.listen or conf.bus.listen, connect=args.connect or conf.bus.connect))
     with stop_on_signals() as stop:
         return main(conf, stop, duration=args.duration, monitor=not args.no_monitor, sim_site=args.sim_site,
                     seed=args.seed, robots=not args.no_robots, detectors=args.detectors)

@@ -1,7 +1,9 @@
-"""``fleetwatch``: one console script; each subcommand lives beside the code it drives.
+"""``fleetwatch``: one console script.
 
 Each command module exposes ``configure(parser)`` (adds its arguments) and ``run(args) -> int``, and
-keeps heavy imports (torch, zenoh) inside ``run`` so ``fleetwatch --help`` stays fast.
+keeps heavy imports (torch, zenoh) inside ``run`` so ``fleetwatch --help`` stays fast. The offline tools
+(detect, calibrate, eval, sim) live beside the code they drive; the commands that join the bus are in
+``fleetwatch.commands`` (they compose several packages: sources, sessions, pipelines).
 """
 
 from __future__ import annotations
@@ -19,12 +21,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("detector.cli_calibrate", "self-calibrate the match threshold Δ for a camera"),
     "sim": ("agents.sim.cli", "simulated inspection site: export datasets"),
     "eval": ("detector.evaluate", "score the pipeline on a dataset with ground truth"),
-    "agent": ("agents.agent", "run a robot agent that publishes frames and poses"),
-    "store": ("store.cli", "record clean runs, serve references"),
-    "detect-service": ("detector.service", "run the detector service on the bus"),
-    "replay": ("store.replay", "publish an MCAP recording into the bus"),
-    "up": ("fleet.up", "run the whole local fleet demo on this machine"),
-    "monitor": ("monitor.server", "serve the anomaly monitor web page"),
+    "agent": ("fleetwatch.commands.agent", "run a robot agent that publishes frames and poses"),
+    "store": ("fleetwatch.commands.store", "record clean runs, serve references"),
+    "detect-service": ("fleetwatch.commands.detect_service", "run the detector service on the bus"),
+    "replay": ("fleetwatch.commands.replay", "publish an MCAP recording into the bus"),
+    "up": ("fleetwatch.up", "run the whole local fleet demo on this machine"),
+    "monitor": ("fleetwatch.commands.monitor", "serve the anomaly monitor web page"),
 }
 
 
@@ -36,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:
-            if e.name and e.name.split(".")[0] in ("agents", "detector", "store", "fleet", "monitor"):
+            if e.name and e.name.split(".")[0] in ("agents", "detector", "store", "fleet", "monitor", "fleetwatch"):
                 continue  # a component not built into this install
             raise
         p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip().splitlines()[0])

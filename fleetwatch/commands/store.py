@@ -8,9 +8,14 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
+
+from fleet.bus import BusError
+from fleet.source import SourceError
+from fleetwatch import args as common
+from fleetwatch.procs import stop_on_signals
+from store import record, serve
 
 log = logging.getLogger(__name__)
 
@@ -18,30 +23,24 @@ log = logging.getLogger(__name__)
 def _configure_record(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", required=True, help="robot id (as in fleet.toml)")
     p.add_argument("--out", required=True, help="MCAP file to write")
-    p.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
+    common.add_bus_arguments(p)
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: Ctrl-C)")
-    p.add_argument("--connect", action="append", default=None, metavar="EP", help="router endpoint")
     p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
 
 
 def _run_record(args: argparse.Namespace) -> int:
-    from fleet import config, procs
-    from store.record import record
-
-    conf = config.load(args.config)
+    conf = common.load_config(args)
     conf.robot(args.robot)  # a ConfigError before anything is opened
     try:
-        with procs.stop_on_signals() as stop:
-            counts = record(conf, args.robot, args.out, connect=args.connect, duration=args.duration,
-                            stop_event=stop, views=not args.wire_only)
+        with stop_on_signals() as stop:
+            counts = record.record(conf, args.robot, args.out, duration=args.duration, stop_event=stop,
+                                   views=not args.wire_only, **common.bus_overrides(args))
+    except BusError as e:
+        print(f"fleetwatch store record: {e}", file=sys.stderr)
+        return 1
     except OSError as e:
         print(f"fleetwatch store record: cannot write {args.out}: {e}", file=sys.stderr)
         return 1
-    except Exception as e:
-        if type(e).__name__ == "ZError":
-            print(f"fleetwatch store record: cannot join the bus: {e}", file=sys.stderr)
-            return 1
-        raise
     print(f"{args.out}: {counts.frames} frames, {counts.poses} poses, {counts.bad} bad messages skipped")
     return 0
 
@@ -56,17 +55,15 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", required=True, help="robot id whose cameras (fleet.toml) render the run")
     p.add_argument("--kind", choices=("reference", "query"), default="reference")
     p.add_argument("--out", required=True, help="MCAP file to write")
-    p.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
+    common.add_config_argument(p)
     p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg")
     p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
 
 
 def _run_export(args: argparse.Namespace) -> int:
-    from agents.sources import SourceError
-    from fleet import config
-    from store.record import write_sim_run
+    from fleetwatch.sources import write_sim_run
 
-    conf = config.load(args.config)
+    conf = common.load_config(args)
     robot = conf.robot(args.robot)
     try:
         counts = write_sim_run(args.out, args.site, args.seed, args.robot, robot.cameras, args.kind,
@@ -80,23 +77,34 @@ def _run_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_serve(p: argparse.ArgumentParser) -> None:
+    common.add_bus_arguments(p)
+    p.add_argument("--run", action="append", default=[], metavar="FILE.mcap",
+                   help="a clean run to serve (repeatable; default: store.runs of the config)")
+    p.add_argument("--lazy", action="store_true", help="extract features on first query instead of before serving")
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    conf = common.load_config(args)
+    try:
+        with stop_on_signals() as stop:
+            return serve.main(conf, args.run or None, stop, serve_conf={"eager": not args.lazy},
+                              **common.bus_overrides(args))
+    except serve.StoreError as e:
+        print(f"fleetwatch store serve: {e}", file=sys.stderr)
+        return 1
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="store_command", metavar="ACTION")
-    p = sub.add_parser("record", help="record a robot's frames and poses from the bus to MCAP")
-    _configure_record(p)
-    p.set_defaults(_store_run=_run_record)
-    p = sub.add_parser("export", help="write a simulated run straight to MCAP (no bus)")
-    _configure_export(p)
-    p.set_defaults(_store_run=_run_export)
-    try:
-        serve = importlib.import_module("store.serve")
-    except ModuleNotFoundError as e:
-        if e.name != "store.serve":
-            raise
-        return
-    p = sub.add_parser("serve", help="serve reference keyframes and calibration on the bus")
-    serve.configure_serve(p)
-    p.set_defaults(_store_run=serve.run_serve)
+    for name, help_, conf_fn, run_fn in (
+        ("record", "record a robot's frames and poses from the bus to MCAP", _configure_record, _run_record),
+        ("export", "write a simulated run straight to MCAP (no bus)", _configure_export, _run_export),
+        ("serve", "serve reference keyframes and calibration on the bus", _configure_serve, _run_serve),
+    ):
+        p = sub.add_parser(name, help=help_)
+        conf_fn(p)
+        p.set_defaults(_store_run=run_fn)
 
 
 def run(args: argparse.Namespace) -> int:
