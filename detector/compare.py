@@ -1,0 +1,259 @@
+"""One frame → one ``AnomalyReport``: pose, references from the store, Δ, comparison, confirmation.
+
+Per frame: the query's features are extracted first (they need no pose); the camera pose at the frame's
+stamp comes from the pose buffer (``detector.poses``); the store is asked for the nearest admissible
+references (``ReferenceQuery``); the pipeline compares the frame with the best one using the store's
+calibrated Δ (or fleet.toml's). A frame that cannot be compared is a ``cannot_compare`` report with the
+reason (no pose yet, corrupt JPEG, no reference near this pose, store silent): never a silent "no anomaly".
+
+**Multi-reference confirmation.** When the best reference yields regions and the store returned ≥ 2
+candidates, the frame is compared with the next candidate too, and a region is kept only if a region of
+that second comparison overlaps it (IoU ≥ ``confirm_iou`` or ≥ half of the smaller box). A "change" that
+only one reference disagrees with — a reference frame with motion blur, a person walking through the
+clean run, a bad registration — is dropped. When the second comparison cannot be made, the first one's
+regions stand (one reference is all there is). The extra comparison runs only for frames with regions,
+so change-free frames cost one comparison.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Protocol
+
+import msgspec
+import numpy as np
+
+from detector.features import Backend
+from detector.ownership import Camera, Item
+from detector.poses import PoseBuffer
+from detector.publish import ServiceStats
+from fleet import images, keys, messages
+from fleet.config import FleetConfig
+from fleet.events import Event
+from fleet.features import Features
+from fleet.geometry import Pose, box_area, box_intersection, box_iou
+from fleet.report import Region, Report, cannot_compare
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger(__name__)
+
+
+class PipelineLike(Protocol):
+    """What the service needs of ``detector.pipeline.Pipeline`` (tests substitute their own)."""
+
+    backend: Backend
+
+    def extract(self, image: np.ndarray) -> Features: ...
+
+    def compare(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
+                query_feats: Features | None, delta: float) -> Report: ...
+
+
+def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float) -> list[Region]:
+    """The regions that a region of the other comparison shows too: box IoU ≥ ``iou``, or an overlap that
+    covers half of the smaller box."""
+    if not regions or not others:
+        return []
+    a = [r.bbox for r in regions]
+    b = [s.bbox for s in others]
+    inter = box_intersection(a, b)
+    smaller = np.minimum(box_area(a)[:, None], box_area(b)[None, :])
+    same = (inter > 0) & ((box_iou(a, b) >= iou) | (inter >= 0.5 * smaller))
+    return [r for r, hit in zip(regions, same.any(axis=1), strict=True) if hit]
+
+
+class StoreClient:
+    """Reference queries to the store over the bus; a query flies while the caller works meanwhile."""
+
+    def __init__(self, session: zenoh.Session, site: str, timeout_s: float) -> None:
+        self.session, self.site, self.timeout_s = session, site, timeout_s
+
+    def ask(self, q: messages.ReferenceQuery) -> tuple[Iterable[zenoh.Reply] | None, str]:
+        """Send a reference query; read its replies with ``reply`` (work can happen in between)."""
+        try:
+            return self.session.get(keys.store_reference(self.site), payload=messages.encode(q),
+                                    timeout=self.timeout_s), ""
+        except Exception as e:  # noqa: BLE001 - the bus failing on one query must not stop the service
+            return None, f"store query failed: {type(e).__name__}: {e}"
+
+    def reply(self, replies: Iterable[zenoh.Reply]) -> tuple[messages.ReferenceReply | None, str]:
+        try:
+            for rep in replies:
+                if rep.ok is not None:
+                    try:
+                        return messages.decode(rep.ok.payload.to_bytes(), messages.ReferenceReply), ""
+                    except messages.MessageError as e:
+                        return None, f"store reply does not decode: {e}"
+                err = rep.err.payload.to_bytes().decode(errors="replace") if rep.err is not None else "?"
+                return None, f"store error: {err}"
+        except Exception as e:  # noqa: BLE001 - the bus failing on one query must not stop the service
+            return None, f"store query failed: {type(e).__name__}: {e}"
+        return None, f"the store did not answer within {self.timeout_s} s"
+
+    def wait_ready(self, stop_event: Event, wait_s: float) -> bool:
+        """Block until the store answers a calibration request (or ``wait_s`` / stop)."""
+        deadline = time.monotonic() + wait_s
+        while not stop_event.is_set() and time.monotonic() < deadline:
+            try:
+                for rep in self.session.get(keys.store_calibration(self.site), timeout=2.0):
+                    if rep.ok is not None:
+                        return True
+            except Exception as e:  # noqa: BLE001
+                log.debug("store not reachable yet: %s", e)
+            stop_event.wait(0.2)
+        return False
+
+
+class FrameComparison:
+    """The per-frame work of the detector service (see the module docstring); thread-safe."""
+
+    def __init__(self, conf: FleetConfig, detector_id: str, sc: dict[str, Any], poses: PoseBuffer,
+                 store: StoreClient, stats: ServiceStats, camera_delta: dict[str, float], stop_event: Event) -> None:
+        self.conf, self.id, self.sc = conf, detector_id, sc
+        self.poses, self.store, self.stats = poses, store, stats
+        self.camera_delta = camera_delta  # calibration file → Δ, read once at start
+        self.stop_event = stop_event
+        self._ref_images: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._ref_lock = threading.Lock()
+
+    def _camera_pose(self, cam: Camera, stamp: float, wait: bool = True) -> tuple[Pose | None, str]:
+        return self.poses.camera_pose(cam.robot_id, stamp, cam.conf.extrinsics, wait=wait,
+                                      stop_event=self.stop_event)
+
+    def _delta(self, cam: Camera, store_delta: float | None, pipeline: PipelineLike) -> tuple[float | None, str]:
+        d = self.conf.detector.delta
+        if isinstance(d, float):
+            return d, ""
+        if d == "store" and store_delta is not None:
+            return float(store_delta), ""
+        if cam.conf.calibration:
+            return self.camera_delta[cam.conf.calibration], ""
+        if d == "config":
+            return None, f"detector.delta = 'config' but camera {cam.conf.name!r} has no calibration file"
+        from detector.calibrate import default_delta
+
+        return default_delta(pipeline.backend), ""
+
+    def _reference_image(self, kf: messages.Keyframe) -> np.ndarray | None:
+        """Decoded reference JPEG; consecutive frames share references, so the last few are kept."""
+        with self._ref_lock:
+            img = self._ref_images.get(kf.keyframe_id)
+            if img is not None:
+                self._ref_images.move_to_end(kf.keyframe_id)
+                return img
+        try:
+            img = images.decode(kf.jpeg, "jpeg")
+        except images.ImageError:
+            return None
+        with self._ref_lock:
+            self._ref_images[kf.keyframe_id] = img
+            while len(self._ref_images) > 16:
+                self._ref_images.popitem(last=False)
+        return img
+
+    def failed(self, item: Item, reason: str) -> messages.AnomalyReport:
+        """The report of a frame the pipeline raised on (the service never stops on one frame)."""
+        f = item.frame
+        return messages.AnomalyReport(f.robot_id, f.camera, f.stamp, f.seq, self.id, cannot_compare(reason))
+
+    def process(self, cam: Camera, item: Item, pipeline: PipelineLike) -> messages.AnomalyReport:
+        """One frame → one ``AnomalyReport`` (published by the caller)."""
+        frame = item.frame
+        intr = cam.conf.intrinsics
+        common: dict[str, Any] = dict(robot_id=frame.robot_id, camera=frame.camera, stamp=frame.stamp,
+                                      seq=frame.seq, detector_id=self.id, intrinsics=intr)
+        backend = pipeline.backend.name
+
+        def fail(reason: str, **kw: Any) -> messages.AnomalyReport:
+            self.stats.note(frame.robot_id, f"{frame.robot_id}/{frame.camera}#{frame.seq}: {reason}",
+                            "cannot_compare")
+            return messages.AnomalyReport(report=cannot_compare(reason, backend=backend,
+                                                                image_size=(frame.width, frame.height)),
+                                          **common, **kw)
+
+        try:
+            img = images.frame_image(frame)
+        except images.ImageError as e:
+            return fail(f"corrupt image: {e}")
+
+        def ask(p: Pose) -> tuple[Iterable[zenoh.Reply] | None, str]:
+            return self.store.ask(messages.ReferenceQuery(
+                frame.robot_id, frame.camera, p, top_k=max(1, self.conf.store.top_k),
+                max_distance=self.conf.detector.max_distance, max_angle_deg=self.conf.detector.max_angle_deg,
+                backend=backend))
+
+        # Overlap the waits with the vision work: when the pose is known already, the store query flies
+        # while the query's features are extracted; otherwise extraction (which needs no pose) goes first
+        # and the bracketing pose (≤ 1/pose_rate later) has usually arrived by the time it is needed.
+        t0 = time.perf_counter()
+        pose, why = self._camera_pose(cam, frame.stamp, wait=False)
+        pending, qwhy = ask(pose) if pose is not None else (None, "")
+        t1 = time.perf_counter()
+        qf = pipeline.extract(img)
+        t_extract = (time.perf_counter() - t1) * 1e3
+        if pose is None:
+            pose, why = self._camera_pose(cam, frame.stamp)
+            if pose is None:
+                return fail(why)
+            pending, qwhy = ask(pose)
+        t_wait = time.perf_counter()
+        reply, why = self.store.reply(pending) if pending is not None else (None, qwhy)
+        t_store = (time.perf_counter() - t_wait) * 1e3  # time still spent waiting for the store after extraction
+        if reply is None:
+            return fail(why, camera_pose=pose)
+        if not reply.candidates:
+            return fail(reply.reason or "no reference keyframe near this pose", camera_pose=pose)
+        delta, why = self._delta(cam, reply.delta, pipeline)
+        if delta is None:
+            return fail(why, camera_pose=pose)
+        self.stats.set_delta(frame.robot_id, frame.camera, delta)
+
+        def compare(kf: messages.Keyframe) -> Report:
+            ref = self._reference_image(kf)
+            if ref is None:
+                return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend)
+            rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
+            return pipeline.compare(ref, img, rf, qf, delta)
+
+        best = reply.candidates[0]
+        t2 = time.perf_counter()
+        report = compare(best)
+        t_compare = (time.perf_counter() - t2) * 1e3
+        confirmed_by = ""
+        if self.sc["confirm"] and report.status == "ok" and report.regions and len(reply.candidates) >= 2:
+            for other in reply.candidates[1:]:
+                second = compare(other)
+                if second.status != "ok":
+                    continue
+                keep = confirmed(report.regions, second.regions, float(self.sc["confirm_iou"]))
+                confirmed_by = other.keyframe_id
+                report = msgspec.structs.replace(report, regions=keep)
+                break
+        t_confirm = (time.perf_counter() - t2) * 1e3 - t_compare
+        timings = dict(report.timings_ms)
+        # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync
+        timings.update(store_wait_ms=t_store, service_extract_ms=t_extract, compare_ms=t_compare,
+                       confirm_ms=t_confirm, pipeline_ms=t_extract + t_compare + t_confirm,
+                       service_ms=(time.perf_counter() - t0) * 1e3)
+        report = msgspec.structs.replace(report, timings_ms=timings)
+        has_regions = report.status == "ok" and bool(report.regions)
+        query_jpeg = b""
+        if has_regions:
+            try:
+                query_jpeg = images.frame_jpeg(frame, jpeg_quality=int(self.sc["jpeg_quality"]))
+            except images.ImageError:
+                query_jpeg = b""
+        if report.status != "ok":
+            self.stats.note(frame.robot_id, f"{frame.robot_id}/{frame.camera}#{frame.seq}: {report.reason}",
+                            "cannot_compare")
+        if confirmed_by:
+            log.debug("%s#%d confirmed against %s", frame.robot_id, frame.seq, confirmed_by)
+        return messages.AnomalyReport(report=report, camera_pose=pose, reference_id=best.keyframe_id,
+                                      reference_pose=best.camera_pose, query_jpeg=query_jpeg,
+                                      reference_jpeg=best.jpeg if has_regions else b"", **common)

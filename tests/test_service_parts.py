@@ -1,0 +1,156 @@
+"""The detector service's parts on their own, without a bus: pose buffer, ownership and hand-over,
+confirmation, counters (the service as a whole is tested on the bus in test_service / test_scaleout)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from detector.compare import confirmed
+from detector.ownership import Camera, Item, Ownership, rendezvous_owner
+from detector.poses import PoseBuffer
+from detector.publish import ServiceStats
+from fleet.config import CameraConf
+from fleet.geometry import CameraModel, Pose
+from fleet.messages import Frame
+from fleet.report import Region
+
+MODEL = CameraModel(320, 240, 250.0, 250.0, 160.0, 120.0)
+
+
+def poses(**kw) -> PoseBuffer:
+    conf = dict(max_gap_s=0.5, wait_s=0.2, max_extrapolate_s=0.06) | kw
+    return PoseBuffer(["r1"], 100, **conf)
+
+
+def test_camera_pose_is_interpolated_between_bracketing_poses():
+    buf = poses()
+    for i in range(3):
+        assert buf.add("r1", 10.0 + 0.1 * i, Pose((float(i), 0.0, 0.0))) == ""
+    ext = Pose((0.0, 0.0, 1.0))
+    p, why = buf.camera_pose("r1", 10.05, ext)
+    assert why == "" and p.position == pytest.approx((0.5, 0.0, 1.0))
+
+
+def test_camera_pose_extrapolates_a_little_and_refuses_more():
+    buf = poses()
+    buf.add("r1", 10.0, Pose((0.0, 0.0, 0.0)))
+    buf.add("r1", 10.1, Pose((1.0, 0.0, 0.0)))
+    p, _ = buf.camera_pose("r1", 10.15, Pose())  # 50 ms ahead: constant velocity
+    assert p.position == pytest.approx((1.5, 0.0, 0.0))
+    t = time.monotonic()
+    p, why = buf.camera_pose("r1", 10.5, Pose())  # 400 ms ahead: waits wait_s for a pose, then says why
+    assert p is None and "no pose at or after" in why and time.monotonic() - t >= 0.15
+    p, why = buf.camera_pose("r1", 10.5, Pose(), wait=False)
+    assert p is None and "no pose at or after" in why
+
+
+def test_a_pose_arriving_while_a_frame_waits_is_used():
+    buf = poses(wait_s=5.0, max_extrapolate_s=0.0)
+    buf.add("r1", 10.0, Pose((0.0, 0.0, 0.0)))
+    threading.Timer(0.1, buf.add, args=("r1", 10.4, Pose((2.0, 0.0, 0.0)))).start()
+    p, why = buf.camera_pose("r1", 10.2, Pose())
+    assert why == "" and p.position == pytest.approx((1.0, 0.0, 0.0))
+
+
+def test_bad_poses_are_refused_and_a_clock_jump_restarts_the_buffer():
+    buf = poses()
+    assert "non-finite" in buf.add("r1", 1.0, Pose((float("nan"), 0.0, 0.0)))
+    assert "zero quaternion" in buf.add("r1", 1.0, Pose((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0)))
+    p, why = buf.camera_pose("r1", 1.0, Pose(), wait=False)
+    assert p is None and "no pose received yet" in why
+    buf.add("r1", 100.0, Pose((1.0, 0.0, 0.0)))
+    buf.add("r1", 100.1, Pose((2.0, 0.0, 0.0)))
+    buf.add("r1", 5.0, Pose((9.0, 0.0, 0.0)))  # the robot restarted: the old history would mislead
+    buf.add("r1", 5.1, Pose((9.0, 1.0, 0.0)))
+    p, _ = buf.camera_pose("r1", 5.05, Pose())
+    assert p.position == pytest.approx((9.0, 0.5, 0.0))
+
+
+def item(seq: int, robot: str = "r1") -> Item:
+    return Item(Frame(robot, "front", 100.0 + seq, seq, "jpeg", 320, 240, b""), time.time_ns() + seq, None)
+
+
+def ownership(robots=("r1", "r2"), pinned: bool = False, detector: str = "d1", handover_s: float = 0.0):
+    cams = {(r, "front"): Camera(r, CameraConf("front", MODEL, rate_hz=5.0)) for r in robots}
+    stats = ServiceStats(detector, robots)
+    return Ownership(detector, cams, pinned=pinned, stats=stats, handover_s=handover_s, backlog_s=6.0), stats
+
+
+def test_a_pinned_detector_owns_its_robots_and_newest_frame_wins():
+    own, stats = ownership(("r1",), pinned=True)
+    cam = own.cams[("r1", "front")]
+    for s in range(3):
+        own.file(cam, item(s))
+    assert [i.frame.seq for i in cam.mailbox] == [2]
+    assert (stats.robots["r1"].frames, stats.robots["r1"].drops) == (3, 2)
+    stop = threading.Event()
+    assert own.next(stop)[1].frame.seq == 2
+    stop.set()
+    assert own.next(stop) is None
+
+
+def test_a_gained_robot_is_served_after_the_grace_from_its_unreported_backlog():
+    own, stats = ownership(handover_s=0.2)
+    own.join()  # alone in the pool: every robot is pending, none owned yet
+    assert own.owned_robots() == [] and set(own.pending) == {"r1", "r2"}
+    cam = own.cams[("r1", "front")]
+    for s in range(4):
+        own.file(cam, item(s))  # not owned yet: the backlog
+    assert list(cam.mailbox) == [] and len(cam.backlog) == 4
+    own.mark_reported("r1", "front", 1, 101.0)  # the previous owner reported seq 1
+    own.activate_due()
+    assert own.owned_robots() == []  # the grace has not passed
+    time.sleep(0.25)
+    own.activate_due()
+    assert own.owned_robots() == ["r1", "r2"]
+    assert [i.frame.seq for i in cam.handover] == [0, 2, 3] and not cam.backlog
+    own.mark_reported("r1", "front", 2, 102.0)  # …and seq 2 while this one waited: skipped when taken
+    stop = threading.Event()
+    got = [own.next(stop)[1].frame.seq for _ in range(2)]
+    assert got == [0, 3] and stats.robots["r1"].frames == 2
+
+
+def test_a_lost_robot_hands_its_waiting_frame_to_the_held_queue():
+    own, _ = ownership()
+    own.join()
+    own.pending = dict.fromkeys(own.pending, 0.0)
+    own.activate_due()
+    other = "d2"
+    lost = [r for r in ("r1", "r2") if rendezvous_owner(r, ["d1", other]) == other]
+    assert lost, "rendezvous gives d2 a robot"
+    cam = own.cams[(lost[0], "front")]
+    own.file(cam, item(7, lost[0]))
+    own.member(other, alive=True)
+    assert lost[0] not in own.owned_robots()
+    assert [i.frame.seq for i in cam.handover] == [7] and not cam.mailbox
+    assert own.next(threading.Event())[1].frame.seq == 7  # still processed here: d2 may never have seen it
+
+
+def region(box) -> Region:
+    return Region(kind="added", source="change", bbox=box, score=0.5)
+
+
+def test_confirmation_keeps_regions_the_other_reference_shows_too():
+    first = [region((0, 0, 10, 10)), region((50, 50, 60, 60)), region((100, 100, 200, 200))]
+    second = [region((1, 1, 11, 11)), region((120, 120, 140, 140))]
+    # IoU ≥ 0.1 keeps the first; the third is kept as the second's box covers half of the smaller box
+    assert confirmed(first, second, 0.1) == [first[0], first[2]]
+    assert confirmed(first, [], 0.1) == [] and confirmed([], second, 0.1) == []
+
+
+def test_problems_are_counted_every_time_and_logged_rarely(caplog):
+    stats = ServiceStats("d1", ["r1"])
+    with caplog.at_level("WARNING", logger="detector.publish"):
+        for seq in range(150):
+            stats.note("r1", f"r1/front#{seq}: corrupt image")
+    assert stats.robots["r1"].errors == 150
+    assert len(caplog.records) == 2  # the 1st and the 100th of one kind of problem
+    stats.set_delta("r1", "front", 0.3)
+    stats.reported("r1", 12.0)
+    msg = stats.message("r1")
+    assert (msg.errors, msg.reports, msg.deltas) == (150, 1, {"front": 0.3})
+    assert np.isclose(msg.latency_ms_p50, 12.0)
