@@ -6,7 +6,9 @@ SIGKILL): a session left open hangs pytest at exit (NOTES: Zenoh pitfalls).
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -26,15 +28,43 @@ class Router:
     session: Any
 
 
-@pytest.fixture
-def router() -> Iterator[Router]:
+@contextlib.contextmanager
+def open_router() -> Iterator[Router]:
+    """A router on a port the system picks (bound, never probed: no other process can take it between a
+    check and the bind), read back from the router itself."""
     from fleet import bus
     from fleet.config import BusConf
 
-    port = bus.free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    with bus.open_session(bus.zenoh_config(BusConf(mode="router", listen=[ep]))) as s:
-        yield Router(ep, port, s)
+    with bus.open_router(BusConf(mode="router", listen=["tcp/127.0.0.1:0"])) as s:
+        ep = bus.bound_endpoints(s)[0]
+        yield Router(ep, int(ep.rsplit(":", 1)[1]), s)
+
+
+@pytest.fixture
+def router() -> Iterator[Router]:
+    with open_router() as r:
+        yield r
+
+
+@pytest.fixture
+def dead_endpoint() -> Iterator[str]:
+    """An endpoint where nobody listens: a port bound here for the test (so nobody else gets it), never
+    listening, so a client that connects there is refused at once."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        yield f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def wait_until(pred: Callable[[], Any], timeout: float, what: str = "condition", poll: float = 0.02) -> Any:
+    """Poll ``pred`` until it returns something true (returned) or ``timeout`` passes (AssertionError)."""
+    end = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() >= end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(poll)
 
 
 CAMERA_TOML = """
@@ -80,21 +110,21 @@ class Children:
     procs: list[tuple[Any, Any]] = field(default_factory=list)
 
     def spawn(self, target: Callable[..., Any], *args: Any, name: str, **kwargs: Any) -> tuple[Any, Any]:
-        from fleet import procs
+        from fleetwatch import procs
 
         pe = procs.spawn(target, *args, name=name, **kwargs)
         self.procs.append(pe)
         return pe
 
     def stop(self, pe: tuple[Any, Any], timeout: float = 10.0) -> int | None:
-        from fleet import procs
+        from fleetwatch import procs
 
         return procs.stop([pe], timeout)[0]
 
 
 @pytest.fixture
 def children() -> Iterator[Children]:
-    from fleet import procs
+    from fleetwatch import procs
 
     c = Children()
     yield c
@@ -227,14 +257,14 @@ class DiffPipeline:
         import cv2
         import numpy as np
 
-        from detector.report import Region, Report
+        from fleet.report import Region, Report
 
         if self.delay_s:
             time.sleep(self.delay_s)
         d = cv2.absdiff(cv2.cvtColor(ref_img, cv2.COLOR_BGR2GRAY), cv2.cvtColor(query_img, cv2.COLOR_BGR2GRAY))
         mask = (cv2.GaussianBlur(d, (5, 5), 0) > 60).astype(np.uint8)
         n, _lab, st, _c = cv2.connectedComponentsWithStats(mask)
-        regions = [Region("segment", (int(x), int(y), int(x + w), int(y + h)), 0.9)
+        regions = [Region(kind="added", source="change", bbox=(int(x), int(y), int(x + w), int(y + h)), score=0.9)
                    for x, y, w, h, a in st[1:] if a >= 150]
         return Report("ok", regions=regions, delta=delta, backend=self.backend.name,
                       image_size=(query_img.shape[1], query_img.shape[0]))

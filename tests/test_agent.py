@@ -3,7 +3,6 @@ this test process opens, and a subscriber here checking keys, attachments and pa
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import subprocess
 import sys
@@ -14,14 +13,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_until
 
-from agents.sources import SourceError
-from fleet import bus, config, keys, messages
+from fleet import config, keys, messages
 from fleet.geometry import read_tum
 from fleet.messages import Frame, PoseMsg
+from fleet.source import SourceError
 
 W, H = 160, 120
-FLEETWATCH = [sys.executable, "-c", "import sys; from fleet.cli import main; sys.exit(main())"]
+FLEETWATCH = [sys.executable, "-m", "fleetwatch"]
 
 
 def make_run(root: Path, n_frames: int = 8, frame_hz: float = 5.0, pose_hz: float = 20.0) -> Path:
@@ -44,20 +44,13 @@ def make_run(root: Path, n_frames: int = 8, frame_hz: float = 5.0, pose_hz: floa
     return run
 
 
-def write_config(root: Path, port: int) -> Path:
+def write_config(root: Path, endpoint: str) -> Path:
     path = root / "fleet.toml"
     path.write_text(
-        f'site = "t"\n[bus]\nmode = "router"\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+        f'site = "t"\n[bus]\nmode = "router"\nlisten = ["{endpoint}"]\n'
         '[[robots]]\nrobot_id = "r1"\npose_rate_hz = 20.0\n  [[robots.cameras]]\n  name = "front"\n  rate_hz = 5.0\n'
         f"  intrinsics = {{ width = {W}, height = {H}, fx = 100.0, fy = 100.0, cx = 80.0, cy = 60.0 }}\n")
     return path
-
-
-@contextlib.contextmanager
-def router(conf: config.FleetConfig):
-    """The test process is the router (no zenohd here); agents join it as clients."""
-    with bus.open_session(bus.zenoh_config(conf.bus, mode="router")) as s:
-        yield s
 
 
 class Collector:
@@ -78,12 +71,10 @@ class Collector:
 
 
 @pytest.fixture
-def fleet(tmp_path):
-    port = bus.free_port()
-    cfg_path = write_config(tmp_path, port)
-    conf = config.load(cfg_path)
-    with router(conf) as session:
-        yield conf, cfg_path, session
+def fleet(tmp_path, router):
+    """The test process is the router (no zenohd here); agents join it as clients."""
+    cfg_path = write_config(tmp_path, router.endpoint)
+    yield config.load(cfg_path), cfg_path, router.session
 
 
 def _agent(cfg_path: Path, source: str, *extra: str) -> subprocess.Popen:
@@ -109,13 +100,14 @@ def test_agent_publishes_frames_and_poses(fleet, tmp_path):
     try:
         t0 = time.time()
         rc, err = _finish(_agent(cfg_path, f"folder:{run}", "--rate-scale", "4", "--wait-subscribers", "10"))
-        time.sleep(0.3)  # last samples in flight
+        src_poses = read_tum(run / "poses.txt")
+        wait_until(lambda: len(got.of("image")) >= 8 and len(got.of("pose")) >= len(src_poses), 10,
+                   "the last samples in flight")
     finally:
         sub.undeclare()
     assert rc == 0, err
     frames = got.of("image")
     poses = got.of("pose")
-    src_poses = read_tum(run / "poses.txt")
     assert len(frames) == 8 and len(poses) == len(src_poses)
     for key, data, att, _ in frames:
         assert key == keys.image(conf.site, "r1", "front")
@@ -147,7 +139,7 @@ def test_agent_encodes_raw_and_png_in_process(fleet, tmp_path):
         try:
             counts = main(conf, "r1", f"folder:{run}", agent_conf={
                 "encoding": encoding, "rate_scale": 50.0, "wait_subscribers_s": 5.0})
-            time.sleep(0.2)
+            wait_until(lambda got=got: len(got.samples) >= 2, 10, "both frames")
         finally:
             sub.undeclare()
         assert counts.frames == 2 and len(got.samples) == 2
@@ -199,19 +191,19 @@ def test_liveliness_token_follows_the_agent_process(fleet, tmp_path):
     ("mcap:/nonexistent/run.mcap", "does not exist"),
     ("sim:office:colour=red", "unknown option 'colour'"),
 ])
-def test_bad_source_is_a_clear_error(tmp_path, capsys, source, message):
-    from fleet.cli import main  # the console script's own entry point, in-process: no bus is reached
+def test_bad_source_is_a_clear_error(tmp_path, capsys, dead_endpoint, source, message):
+    from fleetwatch.cli import main  # the console script's own entry point, in-process: no bus is reached
 
-    cfg_path = write_config(tmp_path, bus.free_port())
+    cfg_path = write_config(tmp_path, dead_endpoint)
     assert main(["agent", "--robot", "r1", "--source", source, "--config", str(cfg_path)]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
 
 
-def test_unknown_robot_is_a_config_error(tmp_path, capsys):
-    from fleet.cli import main
+def test_unknown_robot_is_a_config_error(tmp_path, capsys, dead_endpoint):
+    from fleetwatch.cli import main
 
-    cfg_path = write_config(tmp_path, bus.free_port())
+    cfg_path = write_config(tmp_path, dead_endpoint)
     assert main(["agent", "--robot", "nobody", "--source", "camera:0", "--config", str(cfg_path)]) == 2
     assert "'nobody' is not in the config" in capsys.readouterr().err
 
@@ -230,7 +222,7 @@ def test_video_file_source_is_throttled_to_the_camera_rate(fleet, tmp_path):
     sub = session.declare_subscriber(keys.image(conf.site, "r1", "front"), got)
     try:
         counts = main(conf, "r1", f"camera:{video}", agent_conf={"rate_scale": 5.0, "wait_subscribers_s": 5.0})
-        time.sleep(0.2)
+        wait_until(lambda: len(got.samples) >= counts.frames, 10, "the frames in flight")
     finally:
         sub.undeclare()
     frames = [messages.decode(d, Frame) for _, d, _, _ in got.samples]
@@ -241,11 +233,11 @@ def test_video_file_source_is_throttled_to_the_camera_rate(fleet, tmp_path):
     np.testing.assert_allclose(np.diff([f.stamp for f in frames]), 0.2 / 5.0, atol=1e-6)
 
 
-def test_no_router_is_a_clear_error(tmp_path, capsys):
-    from fleet.cli import main
+def test_no_router_is_a_clear_error(tmp_path, capsys, dead_endpoint):
+    from fleetwatch.cli import main
 
     run = make_run(tmp_path, n_frames=1)
-    cfg_path = write_config(tmp_path, bus.free_port())  # nobody listens there
+    cfg_path = write_config(tmp_path, dead_endpoint)  # nobody listens there
     assert main(["agent", "--robot", "r1", "--source", f"folder:{run}", "--config", str(cfg_path)]) == 1
     assert "cannot join the bus" in capsys.readouterr().err
 
@@ -253,6 +245,7 @@ def test_no_router_is_a_clear_error(tmp_path, capsys):
 def test_agent_republishes_a_recording_as_its_own_robot(fleet, tmp_path):
     from agents.agent import main
     from fleet.geometry import Pose
+    from fleetwatch.sources import open_source  # recordings are the store's: the composition root opens them
     from store.mcap_io import RunWriter
 
     conf, _, session = fleet
@@ -265,8 +258,9 @@ def test_agent_republishes_a_recording_as_its_own_robot(fleet, tmp_path):
     got = Collector()
     sub = session.declare_subscriber(keys.robot_all(conf.site, "r1"), got)
     try:
-        counts = main(conf, "r1", f"mcap:{path}:robot=r7", agent_conf={"rate_scale": 10.0, "wait_subscribers_s": 5})
-        time.sleep(0.2)
+        counts = main(conf, "r1", f"mcap:{path}:robot=r7", agent_conf={"rate_scale": 10.0, "wait_subscribers_s": 5},
+                      opener=open_source)
+        wait_until(lambda: len(got.samples) >= 10, 10, "the samples in flight")
     finally:
         sub.undeclare()
     assert (counts.frames, counts.poses) == (2, 8) and len(got.samples) == 10
@@ -276,7 +270,9 @@ def test_agent_republishes_a_recording_as_its_own_robot(fleet, tmp_path):
     poses = [messages.decode(d, PoseMsg) for _, d, _, _ in got.of("pose")]
     assert [p.pose.position[0] for p in poses] == [float(i) for i in range(8)]
     with pytest.raises(SourceError, match="robot 'r1' is not in"):
-        main(conf, "r1", f"mcap:{path}:robot=r1")
+        main(conf, "r1", f"mcap:{path}:robot=r1", opener=open_source)
+    with pytest.raises(SourceError, match="read by the store"):  # the robot side alone does not open them
+        main(conf, "r1", f"mcap:{path}:robot=r7")
 
 
 def test_keys_doc_lists_every_key_of_the_key_space():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import queue
 import sqlite3
 import subprocess
 import sys
@@ -15,11 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import open_router
 
-from detector.report import Region, Report
-from fleet import bus, keys, messages
+from fleet import keys, messages
 from fleet.config import BusConf, CameraConf, FleetConfig, MonitorConf, RobotConf
 from fleet.geometry import Pose
+from fleet.report import Region, Report
 from monitor import incidents as inc
 from monitor import server
 from monitor import synthetic as syn
@@ -114,13 +116,13 @@ def test_kinds_and_distant_places_stay_separate_incidents(tmp_path):
     with _db(tmp_path) as db:
         b = inc.IncidentBuilder(db, CONF)
         _patrol(b, "r1", [syn.Box(0.0, 0.0), syn.Box(0.0, 0.0, kind="missing")], 2)
-        _patrol(b, "r1", [syn.Box(0.0, 0.0, kind="cluster")], 1, seq0=10)  # cluster and segment are both "added"
+        _patrol(b, "r1", [syn.Box(0.0, 0.0, source="cluster")], 1, seq0=10)  # found by a cluster: still "added"
         b2 = syn.Box(6.0, 0.0)
         b2_base = syn.base_pose(2.0, 0.0, 0.0)
         b.add_report(syn.make_report("r1", "front", 50, 2000.0, b2_base, [b2]))
         incs = sorted(db.incidents(), key=lambda i: i["id"])
         assert [(i["kind"], i["n_sightings"]) for i in incs] == [("added", 3), ("missing", 2), ("added", 1)]
-        assert incs[0]["region_kinds"] == ["cluster", "segment"]
+        assert incs[0]["sources"] == ["cluster", "segment"]
         assert incs[2]["method"] == "ground" and incs[2]["position"]["x"] == pytest.approx(5.8, abs=0.15)
 
 
@@ -179,11 +181,45 @@ def test_sighting_history_per_incident_is_bounded_but_counted(tmp_path):
         assert db.query("SELECT COUNT(*) FROM frames")[0][0] <= 3
 
 
+def test_a_schema_1_database_is_migrated_to_kind_and_source(tmp_path):
+    """A database written before the vocabulary split (sighting kind segment | cluster | missing, incident
+    region_kinds) reads back in the new words, with nothing else changed."""
+    with _db(tmp_path) as db:
+        b = inc.IncidentBuilder(db, CONF)
+        _patrol(b, "r1", [syn.Box(0.0, 0.0), syn.Box(0.0, 0.0, kind="missing", source="unknown")], 2)
+        _patrol(b, "r1", [syn.Box(0.0, 0.0, source="cluster")], 1, seq0=10)
+        want = [(i, db.sightings(i["id"])) for i in db.incidents()]
+    # turn the file into what schema 1 wrote
+    conn = sqlite3.connect(tmp_path / "m.sqlite")
+    conn.execute("UPDATE sightings SET kind=source WHERE kind='added'")
+    conn.execute("ALTER TABLE sightings DROP COLUMN source")
+    conn.execute("ALTER TABLE incidents RENAME COLUMN sources TO region_kinds")
+    for iid, kind in conn.execute("SELECT id, kind FROM incidents").fetchall():
+        old = ["missing"] if kind == "missing" else sorted(
+            {r[0] for r in conn.execute("SELECT kind FROM sightings WHERE incident_id=?", (iid,))})
+        conn.execute("UPDATE incidents SET region_kinds=? WHERE id=?", (json.dumps(old), iid))
+    for fid, regions in conn.execute("SELECT id, regions FROM frames").fetchall():
+        v1 = [{k: v for k, v in {**r, "kind": r["source"] if r["kind"] == "added" else r["kind"]}.items()
+               if k != "source"} for r in json.loads(regions)]
+        conn.execute("UPDATE frames SET regions=? WHERE id=?", (json.dumps(v1), fid))
+    conn.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
+    conn.commit()
+    conn.close()
+    with _db(tmp_path) as db:
+        got = [(i, db.sightings(i["id"])) for i in db.incidents()]
+        assert db.query("SELECT value FROM meta WHERE key='schema_version'") == [("2",)]
+    assert [i["sources"] for i, _ in got] == [["cluster", "segment"], ["unknown"]]
+    assert {(s["kind"], s["source"]) for _, ss in got for s in ss} == {
+        ("added", "segment"), ("added", "cluster"), ("missing", "unknown")}
+    assert all({r["kind"] for s in ss for r in s["frame_regions"]} <= {"added", "missing"} for _, ss in got)
+    assert got == want
+
+
 def test_bad_regions_are_rejected_with_a_reason(tmp_path):
     with _db(tmp_path) as db:
         b = inc.IncidentBuilder(db, CONF)
         rep = syn.make_report("r1", "front", 1, 1.0, syn.base_pose(0, 0, 0), [syn.Box(3.0, 0.0)], images=False)
-        bad = Report(status="ok", regions=[Region(kind="segment", bbox=(50, 50, 40, 60), score=0.5)],
+        bad = Report(status="ok", regions=[Region(kind="added", source="segment", bbox=(50, 50, 40, 60), score=0.5)],
                      image_size=(640, 480))
         with pytest.raises(inc.ReportError, match="empty"):
             b.add_report(messages.AnomalyReport(**{**{f: getattr(rep, f) for f in rep.__struct_fields__},
@@ -255,28 +291,28 @@ def test_locked_database_is_refused_with_a_clear_error(tmp_path):
         assert db.incidents() == []
 
 
-def test_cli_exits_non_zero_naming_the_corrupt_file(tmp_path):
+def test_cli_exits_non_zero_naming_the_corrupt_file(tmp_path, dead_endpoint):
     cfg = tmp_path / "fleet.toml"
     cfg.write_text(
-        f'site = "{SITE}"\n[bus]\nmode = "router"\nlisten = ["tcp/127.0.0.1:{bus.free_port()}"]\n'
+        f'site = "{SITE}"\n[bus]\nmode = "router"\nlisten = ["{dead_endpoint}"]\n'
         '[[robots]]\nrobot_id = "r1"\n  [[robots.cameras]]\n  name = "front"\n'
         '  intrinsics = { width = 640, height = 480, fx = 500.0, fy = 500.0, cx = 320.0, cy = 240.0 }\n'
     )
     bad = tmp_path / "broken.sqlite"
     bad.write_bytes(b"\x00garbage" * 100)
-    r = subprocess.run([sys.executable, "-m", "fleet.cli", "monitor", "--config", str(cfg), "--db", str(bad),
-                        "--port", str(bus.free_port())], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "fleetwatch", "monitor", "--config", str(cfg), "--db", str(bad),
+                        "--port", "0"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 1
     assert str(bad) in r.stderr and "untouched" in r.stderr
     assert bad.read_bytes() == b"\x00garbage" * 100
 
 
 # ------------------------------------------------------------------------------------------ live service
-def fleet_conf(router_port: int, http_port: int, db: Path, robots=("r1", "r2")) -> FleetConfig:
+def fleet_conf(endpoint: str, http_port: int, db: Path, robots=("r1", "r2")) -> FleetConfig:
     return FleetConfig(
         site=SITE,
         robots=[RobotConf(r, [CameraConf("front", syn.INTRINSICS, syn.EXTRINSICS)]) for r in robots],
-        bus=BusConf(mode="router", listen=[f"tcp/127.0.0.1:{router_port}"]),
+        bus=BusConf(mode="router", listen=[endpoint]),
         monitor=MonitorConf(port=http_port, database=str(db)),
     )
 
@@ -310,16 +346,17 @@ def wait_for(fn, timeout: float = 5.0, what: str = "condition"):
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    """A router session (the test's side of the bus) and the monitor running in a thread."""
-    rport, hport = bus.free_port(), bus.free_port()
-    conf = fleet_conf(rport, hport, tmp_path_factory.mktemp("mon") / "m.sqlite")
-    with bus.open_session(bus.zenoh_config(conf.bus)) as session:
-        stop, ready = threading.Event(), threading.Event()
-        th = threading.Thread(target=server.main, args=(conf, stop, ready), daemon=True)
+    """A router session (the test's side of the bus) and the monitor running in a thread, both on ports the
+    system picks (bound, never probed) and read back."""
+    with open_router() as router:
+        conf = fleet_conf(router.endpoint, 0, tmp_path_factory.mktemp("mon") / "m.sqlite")
+        session = router.session
+        stop, ready, url = threading.Event(), threading.Event(), queue.Queue()
+        th = threading.Thread(target=server.main, args=(conf, stop, ready), kwargs={"url_out": url}, daemon=True)
         th.start()
         try:
             assert ready.wait(20), "monitor did not start"
-            yield session, f"http://127.0.0.1:{hport}"
+            yield session, url.get_nowait().rstrip("/")
         finally:
             stop.set()
             th.join(10)
@@ -394,7 +431,8 @@ def test_malformed_and_cannot_compare_reports_are_counted_not_fatal(live):
     base = syn.base_pose(0, 0, 0)
     rep = syn.make_report("r2", "front", 1, 1.0, base, [syn.Box(3.0, 0.0)], images=False)
     bad_box = messages.AnomalyReport(**{**{f: getattr(rep, f) for f in rep.__struct_fields__}, "report": Report(
-        status="ok", regions=[Region(kind="segment", bbox=(900, 900, 950, 950), score=0.5)], image_size=(640, 480))})
+        status="ok", regions=[Region(kind="added", source="segment", bbox=(900, 900, 950, 950), score=0.5)],
+        image_size=(640, 480))})
     put_report(session, k, messages.encode(bad_box))
     session.put(keys.pose(SITE, "r2"), b"garbage pose")
     session.put(keys.stats(SITE, "r2"), b"garbage stats")
@@ -482,7 +520,7 @@ def test_page_and_static_files_are_served(live):
 
 
 def test_settings_merge_and_reject_unknown_keys(tmp_path):
-    conf = fleet_conf(1, 2, tmp_path / "m.sqlite")
+    conf = fleet_conf("tcp/127.0.0.1:1", 2, tmp_path / "m.sqlite")
     m = server.monitor_conf(conf, {"keep_images": 3})
     assert m["keep_images"] == 3 and m["merge_radius_m"] == 1.0 and m["database"] == str(tmp_path / "m.sqlite")
     with pytest.raises(server.ConfigError, match="unknown setting 'keep_imgs'.*keep_images"):

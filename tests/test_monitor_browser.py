@@ -13,7 +13,9 @@ import time
 import urllib.request
 from pathlib import Path
 
+import msgspec
 import pytest
+from conftest import open_router
 
 CHROMIUM = "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
@@ -21,7 +23,7 @@ pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
 
 from playwright.sync_api import expect, sync_playwright  # noqa: E402
 
-from fleet import bus, keys, messages  # noqa: E402
+from fleet import keys, messages  # noqa: E402
 from fleet.config import BusConf, CameraConf, FleetConfig, MonitorConf, RobotConf  # noqa: E402
 from monitor import server  # noqa: E402
 from monitor import synthetic as syn  # noqa: E402
@@ -40,14 +42,21 @@ class MonitorProcess:
         self.ctx = mp.get_context("spawn")
         self.proc = None
 
-    def start(self) -> None:
-        self.stop_event, ready = self.ctx.Event(), self.ctx.Event()
-        self.proc = self.ctx.Process(target=server.main, args=(self.conf, self.stop_event, ready), daemon=True)
+    def start(self) -> str:
+        """Start it; returns the page's URL (the port the monitor bound: ``[monitor] port = 0``)."""
+        self.stop_event, ready, url = self.ctx.Event(), self.ctx.Event(), self.ctx.Queue(1)
+        self.proc = self.ctx.Process(target=server.main, args=(self.conf, self.stop_event, ready),
+                                     kwargs={"url_out": url}, daemon=True)
         self.proc.start()
         end = time.monotonic() + 30
         while not ready.wait(0.1):
             if not self.proc.is_alive() or time.monotonic() > end:
                 raise RuntimeError(f"monitor did not start (exit code {self.proc.exitcode})")
+        page = url.get(timeout=5).rstrip("/")
+        # a restart serves the same page (the browser reconnects to it): keep the port it bound
+        port = int(page.rsplit(":", 1)[1])
+        self.conf = msgspec.structs.replace(self.conf, monitor=msgspec.structs.replace(self.conf.monitor, port=port))
+        return page
 
     def stop(self) -> None:
         if self.proc is None:
@@ -64,19 +73,19 @@ class MonitorProcess:
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
-    rport, hport = bus.free_port(), bus.free_port()
-    conf = FleetConfig(
-        site=SITE,
-        robots=[RobotConf(r, [CameraConf("front", syn.INTRINSICS, syn.EXTRINSICS)]) for r in ("r1", "r2")],
-        bus=BusConf(mode="router", listen=[f"tcp/127.0.0.1:{rport}"]),
-        monitor=MonitorConf(port=hport, database=str(tmp_path_factory.mktemp("web") / "monitor.sqlite")),
-    )
-    with bus.open_session(bus.zenoh_config(conf.bus)) as session:
+    with open_router() as router:  # the router and the page on ports the system picks, read back
+        conf = FleetConfig(
+            site=SITE,
+            robots=[RobotConf(r, [CameraConf("front", syn.INTRINSICS, syn.EXTRINSICS)]) for r in ("r1", "r2")],
+            bus=BusConf(mode="router", listen=[router.endpoint]),
+            monitor=MonitorConf(port=0, database=str(tmp_path_factory.mktemp("web") / "monitor.sqlite")),
+        )
+        session = router.session
         tokens = {r: session.liveliness().declare_token(keys.robot_alive(SITE, r)) for r in ("r1", "r2")}
         mon = MonitorProcess(conf)
-        mon.start()
+        url = mon.start()
         try:
-            yield {"session": session, "tokens": tokens, "monitor": mon, "url": f"http://127.0.0.1:{hport}"}
+            yield {"session": session, "tokens": tokens, "monitor": mon, "url": url}
         finally:
             mon.stop()
             for t in tokens.values():

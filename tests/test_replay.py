@@ -15,20 +15,21 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from conftest import wait_until
 
 from fleet import bus, config, keys, messages
 from fleet.geometry import CameraModel, Pose
 from fleet.messages import Frame, PoseMsg, Stats
 from store import mcap_io
 
-FLEETWATCH = [sys.executable, "-c", "import sys; from fleet.cli import main; sys.exit(main())"]
+FLEETWATCH = [sys.executable, "-m", "fleetwatch"]
 MODEL = CameraModel(160, 120, 100.0, 100.0, 80.0, 60.0)
 
 
-def write_config(root: Path, port: int) -> Path:
+def write_config(root: Path, endpoint: str) -> Path:
     path = root / "fleet.toml"
     path.write_text(
-        f'site = "t"\n[bus]\nmode = "router"\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+        f'site = "t"\n[bus]\nmode = "router"\nlisten = ["{endpoint}"]\n'
         '[[robots]]\nrobot_id = "r1"\n  [[robots.cameras]]\n  name = "front"\n'
         "  intrinsics = { width = 160, height = 120, fx = 100.0, fy = 100.0, cx = 80.0, cy = 60.0 }\n"
         "  extrinsics = { position = [0.2, 0.0, 1.2], orientation = [-0.5, 0.5, -0.5, 0.5] }\n")
@@ -60,12 +61,10 @@ class Collector:
 
 
 @pytest.fixture
-def fleet(tmp_path):
-    port = bus.free_port()
-    cfg_path = write_config(tmp_path, port)
-    conf = config.load(cfg_path)
-    with bus.open_session(bus.zenoh_config(conf.bus, mode="router")) as s:
-        yield conf, cfg_path, s
+def fleet(tmp_path, router):
+    """The test process is the router; the CLIs join it as clients."""
+    cfg_path = write_config(tmp_path, router.endpoint)
+    yield config.load(cfg_path), cfg_path, router.session
 
 
 @contextlib.contextmanager
@@ -86,10 +85,15 @@ def recording(tmp_path) -> tuple[Path, list]:
 
 
 def _wait_matching(pubs, timeout: float = 15.0) -> None:
-    end = time.monotonic() + timeout
-    while not all(p.matching_status.matching for p in pubs):
-        assert time.monotonic() < end, "the recorder never subscribed"
-        time.sleep(0.05)
+    wait_until(lambda: all(p.matching_status.matching for p in pubs), timeout, "the recorder to subscribe")
+
+
+def _recorded(path: Path) -> list:
+    """What a running recorder has flushed so far (its file is complete up to the last flushed chunk)."""
+    try:
+        return list(mcap_io.read_raw(path))
+    except mcap_io.McapFormatError:  # not even the header flushed yet
+        return []
 
 
 def test_record_writes_what_was_published_and_survives_garbage(fleet, tmp_path):
@@ -116,7 +120,8 @@ def test_record_writes_what_was_published_and_survives_garbage(fleet, tmp_path):
                 pubs[image_key].put(messages.encode(msgspec.structs.replace(m if isinstance(m, Frame) else msgs[1],
                                                                              robot_id="intruder")))
                 pubs[stats_key].put(messages.encode(Stats("r1", "d", 1.0, 1, 1, 1, 1, 1, 0, 0, 0)))
-        time.sleep(0.5)
+        # everything published after the bad messages is on disk: the bad ones were handled before
+        wait_until(lambda: len(_recorded(out)) >= len(sent) or proc.poll() is not None, 15, "the recording")
         assert proc.poll() is None, "the recorder died on a bad message"
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=20)
@@ -228,10 +233,10 @@ def test_replay_loop_keeps_stamps_increasing(fleet, recording):
 
 
 @pytest.mark.parametrize("content, message", [(None, "does not exist"), (b"garbage", "not an MCAP file")])
-def test_replay_of_a_bad_file_is_a_clear_error(tmp_path, capsys, content, message):
-    from fleet.cli import main
+def test_replay_of_a_bad_file_is_a_clear_error(tmp_path, capsys, dead_endpoint, content, message):
+    from fleetwatch.cli import main
 
-    cfg_path = write_config(tmp_path, bus.free_port())
+    cfg_path = write_config(tmp_path, dead_endpoint)
     path = tmp_path / "bad.mcap"
     if content is not None:
         path.write_bytes(content)
@@ -257,7 +262,7 @@ def test_sigkilled_recorder_keeps_what_it_had_flushed(fleet, tmp_path):
             pub.put(data)
             sent.append(data)
             time.sleep(0.025)
-        time.sleep(1.2)
+        wait_until(lambda: len(_recorded(out)) >= 40, 15, "the recorder's flushes")
         proc.kill()  # SIGKILL: no chance to write the summary
         proc.wait(10)
     finally:
@@ -276,13 +281,14 @@ def test_record_anomalies_writes_reports_with_annotations(fleet, tmp_path):
     import zenoh
     from mcap.reader import make_reader
 
-    from detector.report import Region, Report
+    from fleet.report import Region, Report
     from store.record import record_anomalies
 
     conf, _, session = fleet
     out = tmp_path / "anomalies.mcap"
     report = messages.AnomalyReport(
-        "r1", "front", 50.2, 1, "det0", Report("ok", regions=[Region("cluster", (5, 6, 40, 50), 0.8)]),
+        "r1", "front", 50.2, 1, "det0",
+        Report("ok", regions=[Region(kind="added", source="cluster", bbox=(5, 6, 40, 50), score=0.8)]),
         query_jpeg=b"\xff\xd8q")
     stop = threading.Event()
     with client(conf) as c, mcap_io.RunWriter(out) as writer:
@@ -295,7 +301,7 @@ def test_record_anomalies_writes_reports_with_annotations(fleet, tmp_path):
             _wait_matching([pub])
             pub.put(b"garbage")
             pub.put(messages.encode(report))
-            time.sleep(0.5)
+            wait_until(lambda: writer.counts["report"] >= 1, 10, "the report to be written")
         finally:
             stop.set()
             worker.join(10)

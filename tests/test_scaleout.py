@@ -8,11 +8,11 @@ import time
 from collections import Counter
 
 import pytest
-from conftest import diff_pipeline, view, write_clean_run
+from conftest import diff_pipeline, view, wait_until, write_clean_run
 from test_service import Robot
 
 from fleet import bus, keys, messages
-from fleet.procs import SPAWN
+from fleetwatch.procs import SPAWN
 
 SC = {"handover_s": 0.6, "stats_period_s": 0.5, "store_wait_s": 30.0}
 
@@ -72,6 +72,27 @@ class Fleet:
         for r in self.robots:
             r.close()
 
+    def sent_after(self, t: float) -> set[tuple[str, int]]:
+        """(robot, seq) of the frames published after monotonic time ``t``."""
+        return {(r, s) for r, v in list(self.sent.items()) for s, w in list(v) if w > t}
+
+
+def reported(col, detector: str | None = None, frames: set | None = None) -> set[tuple[str, int]]:
+    """(robot, seq) reported (by ``detector``, among ``frames``) so far."""
+    return {(x.robot_id, x.seq) for x in col.snapshot()
+            if (detector is None or x.detector_id == detector) and (frames is None or (x.robot_id, x.seq) in frames)}
+
+
+def robots_of(frames: set[tuple[str, int]]) -> set[str]:
+    return {r for r, _ in frames}
+
+
+def final_stats(stats, detector: str, since: float) -> None:
+    """Wait for the Stats a detector publishes as it stops: the first stamped after it was told to (``since``,
+    wall clock) — once its stop event is set it publishes no periodic ones."""
+    wait_until(lambda: any(s.detector_id == detector and s.stamp >= since for s in stats.snapshot()), 10,
+               f"{detector}'s final stats")
+
 
 def test_two_detectors_four_robots_no_duplicate_no_missing(router, write_fleet, tmp_path, children, collect):
     robots = ["r1", "r2", "r3", "r4"]
@@ -82,18 +103,26 @@ def test_two_detectors_four_robots_no_duplicate_no_missing(router, write_fleet, 
         col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
         stats = collect(client, keys.all_stats(conf.site), messages.Stats)
         d1 = start_detector(children, conf, "d1")
+        t0 = time.monotonic()
         fleet = Fleet(client, conf, robots, every=8)  # 4 robots × 2.5 Hz
-        time.sleep(2.0)
+        wait_until(lambda: robots_of(reported(col, "d1", fleet.sent_after(t0))) == set(robots), 20,
+                   "d1 to report every robot")
         d2 = start_detector(children, conf, "d2")
-        time.sleep(3.0)
-        t_d2_stop = time.monotonic()
+        t_d2_start = time.monotonic()
+        wait_until(lambda: len(reported(col, "d2", fleet.sent_after(t_d2_start))) >= 5, 20,
+                   "d2 to take its share")
+        t_d2_stop, t_d2_stop_wall = time.monotonic(), time.time()
         assert children.stop(d2) == 0  # graceful leave
-        time.sleep(2.5)
+        # after d2 left (plus the hand-over grace), d1 reports every robot
+        wait_until(lambda: robots_of(reported(col, "d1", fleet.sent_after(t_d2_stop + 1.5))) == set(robots), 20,
+                   "d1 to take d2's robots over")
         fleet.close()
         sent = {(r, s) for r, v in fleet.sent.items() for s, _ in v}
         col.wait_for(lambda items: {(x.robot_id, x.seq) for x in items} >= sent, 20)
+        t_d1_stop = time.time()
         assert children.stop(d1) == 0  # its final Stats carry its drop counts
-        time.sleep(0.3)
+        final_stats(stats, "d2", t_d2_stop_wall)
+        final_stats(stats, "d1", t_d1_stop)
         reps = col.snapshot()
         counts = Counter((x.robot_id, x.seq) for x in reps)
         dups = {k: v for k, v in counts.items() if v > 1}
@@ -133,22 +162,29 @@ def test_detector_killed_and_restarted_loses_no_report_after_restart(router, wri
         stats = collect(client, keys.all_stats(conf.site), messages.Stats)
         d1 = start_detector(children, conf, "d1")
         d2 = start_detector(children, conf, "d2")
+        t0 = time.monotonic()
         fleet = Fleet(client, conf, robots, every=8)
-        time.sleep(2.0)
+        wait_until(lambda: len(reported(col, "d2", fleet.sent_after(t0))) >= 5, 20, "d2 to take its share")
         d2[0].kill()
         d2[0].join(5)
         assert d2[0].exitcode == -9
         t_kill = time.monotonic()
-        time.sleep(2.0)  # d1 takes over (grace 0.6 s) and catches up before d2 returns
+        # d1 takes over (grace 0.6 s) and catches up before d2 returns
+        wait_until(lambda: robots_of(reported(col, "d1", fleet.sent_after(t_kill + 1.0))) == set(robots), 20,
+                   "d1 to take the killed detector's robots over")
         d2b = start_detector(children, conf, "d2")
         t_restart = time.monotonic()
-        time.sleep(2.5)
+        wait_until(lambda: len(fleet.sent_after(t_restart)) >= 20
+                   and len(reported(col, "d2", fleet.sent_after(t_restart))) >= 5, 20,
+                   "the restarted d2 to take its robots back")
         fleet.close()
         sent = {(r, s) for r, v in fleet.sent.items() for s, _ in v}
         after = {(r, s) for r, v in fleet.sent.items() for s, w in v if w >= t_restart}
         col.wait_for(lambda items: {(x.robot_id, x.seq) for x in items} >= sent, 20)
+        t_stop = time.time()
         assert children.stop(d2b) == 0 and children.stop(d1) == 0
-        time.sleep(0.3)
+        final_stats(stats, "d2", t_stop)
+        final_stats(stats, "d1", t_stop)
         reps = col.snapshot()
         counts = Counter((x.robot_id, x.seq) for x in reps)
         assert max(counts.values()) == 1, {k: v for k, v in counts.items() if v > 1}
@@ -186,10 +222,11 @@ def test_pinned_robots_by_configuration(router, write_fleet, tmp_path, collect, 
         with bus.open_session(bus.client_of(conf.bus)) as client:
             col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
             fleet = Fleet(client, conf, ["r1", "r2"])
-            time.sleep(1.5)
+            wait_until(lambda: sum(len(v) for v in fleet.sent.values()) >= 16, 10, "8 frames of each robot")
             fleet.close()
-            assert col.wait_for(lambda items: len(items) >= 5, 10)
-            time.sleep(0.5)
+            # every frame of the pinned robot reported; the other's, processed in between, would be in by then
+            mine = {(r, s) for r, v in fleet.sent.items() for s, _ in v if r in pinned}
+            assert col.wait_for(lambda items: {(x.robot_id, x.seq) for x in items} >= mine, 10)
             assert {x.robot_id for x in col.snapshot()} == set(pinned)
     finally:
         stop.set()

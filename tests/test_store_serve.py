@@ -7,7 +7,7 @@ import threading
 import msgspec
 import numpy as np
 import pytest
-from conftest import base_pose, diff_pipeline, write_clean_run
+from conftest import base_pose, diff_pipeline, wait_until, write_clean_run
 
 from fleet import bus, keys, messages
 from fleet.geometry import Pose
@@ -156,10 +156,21 @@ def test_missing_run_is_a_clear_error(router, write_fleet, tmp_path):
         load_run(tmp_path / "nope.mcap", conf)
 
 
+def _reports_on_disk(root) -> int:
+    """Reports the store's recorder has flushed so far (its file is complete up to the last flush)."""
+    from store import mcap_io
+
+    files = list((root / "runs").glob("anomalies-*.mcap"))
+    try:
+        return sum(1 for f in files for _ in mcap_io.read_raw(f, kinds=("report",)))
+    except mcap_io.McapFormatError:  # the header is not flushed yet
+        return 0
+
+
 def test_store_records_every_anomaly_report_it_hears(router, write_fleet, tmp_path):
     import zenoh
 
-    from detector.report import Region, Report
+    from fleet.report import Region, Report
     from store import serve
     from store.mcap_io import read_messages
 
@@ -174,15 +185,13 @@ def test_store_records_every_anomaly_report_it_hears(router, write_fleet, tmp_pa
         with bus.open_session(bus.client_of(conf.bus)) as client:
             pub = client.declare_publisher(keys.anomalies(conf.site, "r1", "front"),
                                            congestion_control=zenoh.CongestionControl.BLOCK)
-            import time
-
-            time.sleep(0.3)
+            wait_until(lambda: pub.matching_status.matching, 15, "the store's recorder to subscribe")
+            region = Region(kind="added", source="segment", bbox=(1, 2, 30, 40), score=0.8)
             for seq in range(5):
-                rep = messages.AnomalyReport("r1", "front", 100.0 + seq, seq, "d1",
-                                             Report("ok", regions=[Region("segment", (1, 2, 30, 40), 0.8)]))
+                rep = messages.AnomalyReport("r1", "front", 100.0 + seq, seq, "d1", Report("ok", regions=[region]))
                 pub.put(messages.encode(rep))
             pub.put(b"garbage")  # counted and skipped by the recorder, not fatal
-            time.sleep(1.0)
+            wait_until(lambda: _reports_on_disk(tmp_path) >= 5, 15, "the recorder to flush the reports")
             pub.undeclare()
     finally:
         stop.set()
@@ -194,7 +203,7 @@ def test_store_records_every_anomaly_report_it_hears(router, write_fleet, tmp_pa
 
 
 def test_cli_store_serve_errors(router, write_fleet, tmp_path, capsys):
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     write_fleet(router.endpoint, ["r1"])
     cfg = str(tmp_path / "fleet.toml")

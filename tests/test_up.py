@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -10,28 +11,28 @@ import threading
 import time
 
 import pytest
+from conftest import wait_until
 
 
 @pytest.fixture
 def up_config(tmp_path, write_fleet):
-    """A small fleet (320×240, ORB) whose clean run is a short simulated pass written beforehand."""
-    from fleet import bus
-    from store.record import write_sim_run
+    """A small fleet (320×240, ORB) whose clean run is a short simulated pass written beforehand. The router
+    and the monitor take ports the system picks (``:0``, bound, never probed) and print the real ones."""
+    from fleetwatch.sources import write_sim_run
 
-    port, mport = bus.free_port(), bus.free_port()
-    conf = write_fleet(f"tcp/127.0.0.1:{port}", ["r1", "r2"],
+    conf = write_fleet("tcp/127.0.0.1:0", ["r1", "r2"],
                        detector='backend = "orb"\ndelta = 0.2',
                        store='runs = ["clean.mcap"]',
-                       extra=f'[monitor]\nport = {mport}\ndatabase = "{tmp_path / "monitor.sqlite"}"')
+                       extra=f'[monitor]\nport = 0\ndatabase = "{tmp_path / "monitor.sqlite"}"')
     (tmp_path / "runs").mkdir()
     write_sim_run(tmp_path / "runs" / "clean.mcap", "demo", 0, "r1", list(conf.robot("r1").cameras),
                   kind="reference", duration=20.0)
-    return tmp_path / "fleet.toml", mport
+    return tmp_path / "fleet.toml"
 
 
 def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_config):
-    path, mport = up_config
-    p = subprocess.Popen([sys.executable, "-m", "fleet.cli", "up", "--config", str(path)],
+    path = up_config
+    p = subprocess.Popen([sys.executable, "-m", "fleetwatch", "up", "--config", str(path)],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines: list[str] = []
     seen = threading.Event()
@@ -54,8 +55,8 @@ def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_conf
             p.wait(10)
     t.join(5)
     out = "".join(lines)
-    assert f"monitor: http://127.0.0.1:{mport}/" in out
-    assert "router listening on tcp/127.0.0.1:" in out
+    assert re.search(r"monitor: http://127\.0\.0\.1:[1-9]\d*/", out), out  # the port it really serves on
+    assert re.search(r"router listening on tcp/127\.0\.0\.1:[1-9]\d*", out), out
     assert "stopped (stopped)" in out
     # every child exited by itself (0), none was killed
     tail = [x for x in lines if x.startswith("stopped (")][0]
@@ -71,7 +72,7 @@ def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_conf
 
 
 def test_up_config_errors_exit_non_zero(tmp_path):
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     assert main(["up", "--config", str(tmp_path / "missing.toml")]) == 2
     (tmp_path / "fleet.toml").write_text('site = "x"\nrobots = []\n[store]\nruns = ["nope.mcap"]\n')
@@ -83,14 +84,13 @@ def test_up_hub_mode_two_detectors_share_robots_from_another_host(tmp_path, writ
     """``--no-robots --detectors 2``: the hub of a multi-host fleet; a robot joins by ``bus.connect``."""
     import msgspec
 
-    from fleet import bus, keys, procs
-    from fleet.up import main as up_main
-    from store.record import write_sim_run
+    from fleet import bus, keys
+    from fleetwatch import procs
+    from fleetwatch.sources import write_sim_run
+    from fleetwatch.up import main as up_main
 
-    port = bus.free_port()
-    conf = write_fleet(f"tcp/127.0.0.1:{port}", ["r1", "r2"], detector='backend = "orb"\ndelta = 0.2',
+    conf = write_fleet("tcp/127.0.0.1:0", ["r1", "r2"], detector='backend = "orb"\ndelta = 0.2',
                        store='runs = ["clean.mcap"]\nrecord_anomalies = false')
-    conf = msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, connect=[f"tcp/127.0.0.1:{port}"]))
     (tmp_path / "runs").mkdir()
     write_sim_run(tmp_path / "runs" / "clean.mcap", "demo", 0, "r1", list(conf.robot("r1").cameras),
                   kind="reference", duration=4.0)
@@ -106,13 +106,17 @@ def test_up_hub_mode_two_detectors_share_robots_from_another_host(tmp_path, writ
         while "no simulated robots" not in out.getvalue() and time.monotonic() < end and t.is_alive():
             time.sleep(0.2)
         assert "detector d2: up" in out.getvalue(), out.getvalue()
+        # another host joins by bus.connect: the endpoint the hub's router printed
+        ep = re.search(r"router listening on (\S+)", out.getvalue()).group(1)
+        other = msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, connect=[ep]))
         alive: set[str] = set()
-        with bus.open_session(bus.client_of(conf.bus)) as s:
+        want = {keys.detector_alive(conf.site, "d1"), keys.detector_alive(conf.site, "d2")}
+        with bus.open_session(bus.client_of(other.bus)) as s:
             sub = s.liveliness().declare_subscriber(keys.all_detectors_alive(conf.site),
                                                     lambda smp: alive.add(str(smp.key_expr)), history=True)
-            time.sleep(1.0)
+            wait_until(lambda: alive >= want, 10, "both detectors' tokens")
             sub.undeclare()
-        assert alive == {keys.detector_alive(conf.site, "d1"), keys.detector_alive(conf.site, "d2")}
+        assert alive == want
     finally:
         stop.set()
         t.join(60)
