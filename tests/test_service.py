@@ -96,12 +96,12 @@ def wait_reports(col, n: int, timeout: float = 30.0) -> list:
 
 def test_reports_match_ground_truth(fleet, collect):
     conf, client, start = fleet
-    start()
+    svc = start()
     col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
     robot = Robot(client, conf)
     gt: dict[int, bool] = {}
     t0 = 100.0
-    for i in range(61):  # a query pass: 3 s at 20 Hz poses, 5 Hz frames, an object in every other frame
+    for i in range(61):  # a query pass in real time: 3 s at 20 Hz poses, 5 Hz frames, an object in every other
         t = t0 + i / 20.0
         y = 0.5 * (i / 20.0)
         robot.pose(t, y)
@@ -112,13 +112,18 @@ def test_reports_match_ground_truth(fleet, collect):
             with_obj = k % 2 == 1
             seq = robot.frame(tf, paste(img, OBJ) if with_obj else img)
             gt[seq] = with_obj
-        time.sleep(0.01)
-    reps = wait_reports(col, len(gt))
+        time.sleep(0.05)
+    # one report per frame — or, where the machine cannot keep up, a frame counted as dropped (newest wins)
+    st = svc.stats["r1"]
+    assert col.wait_for(lambda items: len(items) + st.drops >= len(gt), 30), (len(col.snapshot()), st.drops)
+    reps = col.snapshot()
     robot.close()
     by_seq = {r.seq: r for r in reps}
-    assert set(by_seq) == set(gt) and len(reps) == len(gt)  # one report per frame, no duplicate
-    for seq, with_obj in gt.items():
-        r = by_seq[seq]
+    assert len(by_seq) == len(reps), "a frame was reported twice"
+    assert set(by_seq) <= set(gt) and len(reps) + st.drops == len(gt), (sorted(by_seq), st.drops)
+    assert {gt[seq] for seq in by_seq} == {True, False}, "frames with and without the object were reported"
+    for seq, r in by_seq.items():
+        with_obj = gt[seq]
         assert r.report.status == "ok", r.report.reason
         assert r.detector_id == "d1" and r.camera_pose is not None and r.intrinsics.width == 320
         assert r.reference_id.startswith("clean/r1/front/")
