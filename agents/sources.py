@@ -17,9 +17,12 @@ from typing import Any
 from fleet.geometry import StampedPose
 from fleet.source import CameraSpec, Event, ImageEvent, PoseEvent, Source, SourceError, parse_source
 
-__all__ = ["CameraSource", "FolderSource", "SimSource", "open_source", "prefetched"]
+# the interface's names are re-exported for one release (they lived here before ``fleet.source``)
+__all__ = ["CameraSource", "Event", "FolderSource", "ImageEvent", "PoseEvent", "SimSource", "Source",
+           "SourceError", "open_source", "prefetched"]
 
 log = logging.getLogger(__name__)
+
 
 def _merge(poses: list[StampedPose], frames: Iterator[ImageEvent]) -> Iterator[Event]:
     """Interleave poses and frames by stamp; at equal stamps the pose comes first."""
