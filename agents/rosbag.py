@@ -20,7 +20,8 @@ What a bag gives fleetwatch, and how:
 
 Topics are chosen with options (``image_topic``, ``pose_topic``, ``camera_info_topic``, ``base_frame``,
 ``map_frame``) or detected when a bag has exactly one candidate of each; otherwise ``BagError`` lists the
-candidates with their types and counts (the same table ``fleetwatch bag info PATH`` prints). Messages are
+candidates with their types and counts (the same table ``fleetwatch bag info PATH`` prints,
+``fleetwatch.commands.bag``). Messages are
 streamed from the bag (nothing is loaded whole except ``/tf``), with an optional progress bar.
 """
 
@@ -38,8 +39,10 @@ from typing import Any
 
 import numpy as np
 
-from agents.sources import Event, ImageEvent, PoseEvent, Source, SourceError
 from fleet.geometry import CameraModel, Pose, StampedPose, interpolate
+from fleet.ros import is_bag as is_bag  # re-exported: where a bag is told from a fleetwatch run (fleet/ros.py)
+from fleet.ros import mcap_profile
+from fleet.source import Event, ImageEvent, PoseEvent, Source, SourceError
 
 log = logging.getLogger(__name__)
 
@@ -70,30 +73,6 @@ class TopicInfo:
     name: str
     msgtype: str
     count: int
-
-
-def is_bag(path: str | Path) -> bool:
-    """A ROS bag: a ROS 2 bag directory (``metadata.yaml``), a ``.bag`` / ``.db3`` file, or an ``.mcap``
-    file written by ROS 2 (MCAP profile ``ros2``; fleetwatch's own recordings have profile ``fleetwatch``)."""
-    p = Path(path)
-    if p.is_dir():
-        return (p / "metadata.yaml").is_file()
-    if p.suffix in (".bag", ".db3"):
-        return True
-    return p.suffix == ".mcap" and p.is_file() and mcap_profile(p) == "ros2"
-
-
-def mcap_profile(path: Path) -> str | None:
-    """The profile in an MCAP file's header (``ros2``, ``fleetwatch``), None when it is not an MCAP file."""
-    from mcap.records import Header
-    from mcap.stream_reader import StreamReader
-
-    try:
-        with path.open("rb") as f:
-            first = next(iter(StreamReader(f).records), None)
-    except Exception:  # not an MCAP at all: the caller's reader will say why
-        return None
-    return first.profile if isinstance(first, Header) else None
 
 
 def default_typestore() -> Any:
@@ -588,30 +567,12 @@ def compressed_encoding(msg: Any) -> str | None:
     return None
 
 
-# --- source strings and CLI flags ------------------------------------------------------------------------
+# --- source strings -------------------------------------------------------------------------------------
 OPTIONS = ("image_topic", "pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera", "domain")
+"""The topic/frame options of ``rosbag:`` and ``ros2:`` sources (the command-line flags are
+``fleetwatch.args.add_ros_arguments``)."""
 
 
 def source_kwargs(options: dict[str, str]) -> dict[str, Any]:
     """Keyword arguments of ``RosbagSource`` from ``rosbag:PATH:k=v`` options (names as ``OPTIONS``)."""
     return {k: v for k, v in options.items() if k in OPTIONS and k != "domain" and v}
-
-
-def add_arguments(parser: Any) -> None:
-    """The bag topic/frame flags, shared by ``agent``, ``replay``, ``store import`` and ``bag info``."""
-    g = parser.add_argument_group("ROS topics and frames (rosbag: and ros2: sources)")
-    g.add_argument("--image-topic", default=None, help="image topic (Image or CompressedImage)")
-    g.add_argument("--pose-topic", default=None, help="pose topic (Odometry, PoseStamped, PoseWithCovariance…)")
-    g.add_argument("--camera-info-topic", default=None, help="CameraInfo topic")
-    g.add_argument("--base-frame", default=None, help="robot base frame (default: odometry child frame or base_link)")
-    g.add_argument("--map-frame", default=None, help="map frame the poses are wanted in (default: map)")
-
-
-def args_options(args: Any) -> dict[str, str]:
-    """The bag flags given on the command line, as source options."""
-    return {k: getattr(args, k) for k in OPTIONS if getattr(args, k, None) is not None}
-
-
-def with_options(spec: str, options: dict[str, str]) -> str:
-    """``rosbag:PATH`` with the flags' options appended (``:image_topic=/cam/image``), for a source string."""
-    return spec + "".join(f":{k}={v}" for k, v in options.items())

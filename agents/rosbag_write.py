@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.sources import Event, ImageEvent, PoseEvent
+from fleet import images
 from fleet.geometry import CameraModel, Pose
+from fleet.source import Event, ImageEvent, PoseEvent
 
 log = logging.getLogger(__name__)
 
@@ -155,8 +156,6 @@ def _ns(stamp: float) -> int:
 def write_events(path: str | Path, events: Iterable[Event], camera: str, model: CameraModel, extrinsics: Pose,
                  *, storage: str = "mcap", encoding: str = "jpeg", jpeg_quality: int = 90) -> dict[str, int]:
     """A source's events (one camera) into a new ROS 2 bag; frames encoded as the agent would publish them."""
-    from agents.agent import encode_image
-
     with BagWriter(path, storage) as w:
         started = False
         for ev in events:
@@ -175,7 +174,8 @@ def write_events(path: str | Path, events: Iterable[Event], camera: str, model: 
             elif ev.data is not None and ev.encoding == encoding:
                 w.write_frame(camera, ns, encoding, data=ev.data)
             else:
-                w.write_frame(camera, ns, encoding, data=encode_image(ev.bgr(), encoding, jpeg_quality))
+                w.write_frame(camera, ns, encoding,
+                              data=images.encode(ev.bgr(), encoding, jpeg_quality=jpeg_quality))
         return dict(w.counts)
 
 
@@ -183,7 +183,7 @@ def write_sim_bag(path: str | Path, site: str, seed: int, camera_conf: list[Any]
                   run_seed: int = 0, sim_path: str = "main", n_frames: int | None = None,
                   duration: float | None = None, pose_rate_hz: float = 20.0, nuisances: str | None = None,
                   storage: str = "mcap", encoding: str = "jpeg", jpeg_quality: int = 90) -> dict[str, int]:
-    """One simulated pass (as ``store.record.write_sim_run``) as a ROS 2 bag of the robot's first camera."""
+    """One simulated pass (as ``fleetwatch.sources.write_sim_run``) as a ROS 2 bag of the robot's first camera."""
     from agents.sources import SimSource
 
     if len(camera_conf) != 1:

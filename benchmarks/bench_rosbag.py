@@ -54,11 +54,10 @@ def _events(n_frames: int):
 
 
 def write_files(d: Path, n_frames: int, encoding: str) -> dict[str, Path]:
-    from agents.agent import default_conf, make_frame
     from agents.rosbag_write import write_events
     from agents.sim import DEFAULT_CAMERA, DEFAULT_EXTRINSICS
-    from agents.sources import ImageEvent
     from fleet.messages import PoseMsg
+    from fleet.source import ImageEvent, make_frame
     from store.mcap_io import RunWriter
 
     out = {}
@@ -68,13 +67,12 @@ def write_files(d: Path, n_frames: int, encoding: str) -> dict[str, Path]:
                      encoding=encoding)
         out[storage] = p
     native = d / f"native_{encoding}.mcap"
-    aconf = dict(default_conf, encoding=encoding)
     seq = pose_seq = 0
     with RunWriter(native, views=False) as w:
         w.write_camera_info("r1", "front", DEFAULT_CAMERA, DEFAULT_EXTRINSICS)
         for ev in _events(n_frames):
             if isinstance(ev, ImageEvent):
-                w.write_frame(make_frame(ev, "r1", "front", seq, ev.stamp, aconf))
+                w.write_frame(make_frame(ev, "r1", "front", seq, ev.stamp, encoding=encoding))
                 seq += 1
             else:
                 w.write_pose(PoseMsg("r1", ev.stamp, pose_seq, ev.pose))

@@ -21,8 +21,8 @@ touched by one). So:
      the box's patch within ±``search`` px of the other (registered) image, taken both ways, stays at or
      below ``max_ncc`` (a patch that only moved — parallax the registration missed, a repeated texture —
      finds itself; flat against flat counts as the same). The direction that fails decides the kind: the
-     query's content absent from the reference is ``cluster`` (added), the reference's absent from the
-     query ``missing``;
+     query's content absent from the reference is ``added``, the reference's absent from the query
+     ``missing``;
    - where the backend has a dense descriptor map, its evidence peaks at ≥ ``min_descriptor`` in the box;
    the keypoint rule always, and ``votes`` of the other (soft) cues must hold.
    On the real dev set + TUM pairs each cue alone separates true from false proposals with AUC 0.65–0.90
@@ -68,7 +68,7 @@ class Proposal:
     mask: np.ndarray  # bool, working scale, full frame
     box: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), working scale
     change: float  # mean change inside
-    kind: str = "cluster"  # cluster (added) | missing
+    kind: str = "added"  # added | missing
     n_unmatched: int = 0
     n_matched: int = 0
     ncc: float = 1.0
@@ -152,7 +152,7 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         ur, mr = int((ir & ~r_matched).sum()), int((ir & r_matched).sum())
         # the keypoint rule counts the side with more unmatched points (an added object hides reference
         # points too, a removed one reveals query points); the kind is decided by the two-way NCC below
-        p.kind = "cluster"
+        p.kind = "added"
         p.n_unmatched, p.n_matched = (uq, mq) if uq >= ur else (ur, mr)
         fails, soft = [], []
         if p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]:

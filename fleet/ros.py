@@ -22,7 +22,8 @@ token per routed publisher, ``@ros2_lv/<zenoh id>/MP/<key, / → §>/<ROS type, 
 type of a topic is learnt (format of eclipse-zenoh/zenoh-plugin-ros2dds ``liveliness_mgt.rs``).
 
 Why a module in ``fleet/``: the agent (ROS 2 robots in) and the monitor side (anomalies out) both speak
-it; like ``fleet/keys.py``, nobody writes an rmw_zenoh key by hand.
+it; like ``fleet/keys.py``, nobody writes an rmw_zenoh key by hand. ``is_bag`` is here too: the agents
+read bags (``agents.rosbag``) and the store refuses one given as a clean run, and neither imports the other.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import functools
 import os
 import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 DEFAULT_DOMAIN = 0
@@ -253,3 +255,28 @@ def deserialize(data: bytes, msgtype: str) -> Any:
     if msgtype not in ts.types:
         raise RosContractError(f"message type {msgtype!r} is not known to fleetwatch's ROS 2 typestore")
     return ts.deserialize_cdr(data, msgtype)
+
+
+# --- bag files -------------------------------------------------------------------------------------------
+def is_bag(path: str | Path) -> bool:
+    """A ROS bag: a ROS 2 bag directory (``metadata.yaml``), a ``.bag`` / ``.db3`` file, or an ``.mcap``
+    file written by ROS 2 (MCAP profile ``ros2``; fleetwatch's own recordings have profile ``fleetwatch``)."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / "metadata.yaml").is_file()
+    if p.suffix in (".bag", ".db3"):
+        return True
+    return p.suffix == ".mcap" and p.is_file() and mcap_profile(p) == "ros2"
+
+
+def mcap_profile(path: Path) -> str | None:
+    """The profile in an MCAP file's header (``ros2``, ``fleetwatch``), None when it is not an MCAP file."""
+    from mcap.records import Header
+    from mcap.stream_reader import StreamReader
+
+    try:
+        with path.open("rb") as f:
+            first = next(iter(StreamReader(f).records), None)
+    except Exception:  # not an MCAP at all: the caller's reader will say why
+        return None
+    return first.profile if isinstance(first, Header) else None

@@ -1,4 +1,5 @@
 """``fleetwatch ros2-out``: anomaly reports as ROS 2 topics on rmw_zenoh (vision_msgs/msg/Detection2DArray).
+The command is ``fleetwatch.commands.ros2_out``.
 
 For ROS 2 nodes (RViz, a mission planner) on rmw_zenoh, with no bridge.
 
@@ -13,9 +14,10 @@ Message contents (the documented choice):
 
 - ``header.stamp`` = the frame's stamp (the robot's clock), ``header.frame_id`` = the camera name;
 - one ``Detection2D`` per region: ``bbox`` centre and size in query-image pixels (theta 0), ``id`` =
-  ``<seq>/<index>``, one hypothesis with ``class_id`` = the region kind (``segment``, ``cluster``,
-  ``missing``) and ``score`` = its score; ``pose`` = the camera's pose in the map at the frame (identity
-  when unknown) — a 2-D detection has no depth, so the pose locates the view, not the object;
+  ``<seq>/<index>``, one hypothesis with ``class_id`` = the region kind (``added`` or ``missing``; a
+  schema-1 report's ``segment`` / ``cluster`` arrive upgraded to ``added``) and ``score`` = its score;
+  ``pose`` = the camera's pose in the map at the frame (identity when unknown) — a 2-D detection has no
+  depth, so the pose locates the view, not the object;
 - every report is published, a change-free frame as an empty ``detections`` list (a heartbeat a planner
   can wait on); reports with status other than ``ok`` are not published.
 
@@ -24,12 +26,11 @@ Reliable, congestion control BLOCK: reports are rare and each one matters.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import queue
-import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -134,15 +135,16 @@ class Ros2Out:
 
 
 def main(conf: FleetConfig, stop_event: threading.Event | Any = None, *, domain: int | None = None,
-         namespace: str = "/fleetwatch", connect: list[str] | None = None,
-         ready_event: threading.Event | Any = None) -> int:
-    """Republish the site's anomaly reports until ``stop_event``; returns how many were published."""
+         namespace: str = "/fleetwatch", connect: Sequence[str] | None = None,
+         listen: Sequence[str] | None = None, ready_event: threading.Event | Any = None) -> int:
+    """Republish the site's anomaly reports until ``stop_event``; returns how many were published.
+
+    Joins the bus as every fleet member does (``fleet.bus.join``: ``BusError`` when it cannot)."""
     from fleet import bus
 
     d = ros.domain_id(domain)
     ros.check_topic(namespace)
     stop = stop_event if stop_event is not None else threading.Event()
-    cfg = bus.zenoh_config(conf.bus, mode="client", listen=[], connect=connect) if connect else bus.client_of(conf.bus)
     q: queue.Queue = queue.Queue(maxsize=1000)
 
     def cb(sample: Any) -> None:
@@ -151,7 +153,7 @@ def main(conf: FleetConfig, stop_event: threading.Event | Any = None, *, domain:
         except queue.Full:
             log.warning("ros2-out: queue full, a report dropped")
 
-    with bus.open_session(cfg) as session:
+    with bus.join(conf.bus, connect=connect, listen=listen) as session:
         out = Ros2Out(session, d, namespace, [(r.robot_id, c.name) for r in conf.robots for c in r.cameras])
         sub = session.declare_subscriber(keys.all_anomalies(conf.site), cb)
         log.info("ros2-out: site %s anomalies → ROS 2 domain %d under %s", conf.site, d, namespace)
@@ -171,29 +173,3 @@ def main(conf: FleetConfig, stop_event: threading.Event | Any = None, *, domain:
             sub.undeclare()
             out.close()
     return out.sent
-
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
-    parser.add_argument("--domain", default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or 0)")
-    parser.add_argument("--namespace", default="/fleetwatch", help="topic namespace (default /fleetwatch)")
-    parser.add_argument("--connect", action="append", default=None, metavar="EP", help="router endpoint")
-
-
-def run(args: argparse.Namespace) -> int:
-    from fleet import config, procs
-
-    conf = config.load(args.config)
-    try:
-        with procs.stop_on_signals() as stop:
-            n = main(conf, stop, domain=args.domain, namespace=args.namespace, connect=args.connect)
-    except ros.RosContractError as e:
-        print(f"fleetwatch ros2-out: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:
-        if type(e).__name__ == "ZError":
-            print(f"fleetwatch ros2-out: cannot join the bus: {e}", file=sys.stderr)
-            return 1
-        raise
-    log.info("ros2-out: published %d reports", n)
-    return 0

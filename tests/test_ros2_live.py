@@ -171,7 +171,7 @@ def test_ros2_source_refuses_bad_topics():
 
 
 def test_anomalies_reach_a_ros2_subscriber_as_detection2darray(router, write_fleet):
-    from detector.report import Region, Report
+    from fleet.report import Region, Report
     from monitor import ros2_out
 
     conf = write_fleet(router.endpoint, ["r-1"])
@@ -187,7 +187,8 @@ def test_anomalies_reach_a_ros2_subscriber_as_detection2darray(router, write_fle
     cam_pose = Pose((1.0, 2.0, 1.2), (-0.5, 0.5, -0.5, 0.5))
     reports = [
         messages.AnomalyReport("r-1", "front", 1765000000.25, 7, "d1", Report(
-            "ok", regions=[Region("segment", (10, 20, 50, 80), 0.9), Region("missing", (100, 40, 140, 60), 0.6)],
+            "ok", regions=[Region(kind="added", source="segment", bbox=(10, 20, 50, 80), score=0.9),
+                              Region(kind="missing", source="change", bbox=(100, 40, 140, 60), score=0.6)],
             image_size=(320, 240)), camera_pose=cam_pose),
         messages.AnomalyReport("r-1", "front", 1765000000.45, 8, "d1", Report("ok", image_size=(320, 240))),
         messages.AnomalyReport("r-1", "front", 1765000000.65, 9, "d1", Report("cannot_compare", reason="no reference")),
@@ -217,7 +218,7 @@ def test_anomalies_reach_a_ros2_subscriber_as_detection2darray(router, write_fle
     assert [(d.bbox.center.position.x, d.bbox.center.position.y, d.bbox.size_x, d.bbox.size_y) for d in a.detections] \
         == [(30.0, 50.0, 40.0, 60.0), (120.0, 50.0, 40.0, 20.0)]
     assert [(d.id, d.results[0].hypothesis.class_id, d.results[0].hypothesis.score) for d in a.detections] \
-        == [("7/0", "segment", 0.9), ("7/1", "missing", 0.6)]
+        == [("7/0", "added", 0.9), ("7/1", "missing", 0.6)]
     assert a.detections[0].results[0].pose.pose.position.x == 1.0 and b.detections.__len__() == 0
     atts = [ros.decode_attachment(att) for _k, _d, att in got]
     assert [x.seq for x in atts] == [0, 1] and atts[0].gid == atts[1].gid

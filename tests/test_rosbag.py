@@ -21,7 +21,7 @@ from conftest import base_pose, diff_pipeline, fleet_toml, paste, view
 
 from fleet.geometry import CameraModel, Pose
 
-FLEETWATCH = [sys.executable, "-c", "import sys; from fleet.cli import main; sys.exit(main())"]
+FLEETWATCH = [sys.executable, "-m", "fleetwatch"]
 SIZE = (320, 240)
 MODEL = CameraModel(320, 240, 250.0, 250.0, 160.0, 120.0)  # fleet_toml's camera at 320×240
 EXTRINSICS = Pose((0.2, 0.0, 1.2), (-0.5, 0.5, -0.5, 0.5))  # fleet_toml's mounting
@@ -201,7 +201,7 @@ def _same_pose(a: Pose, b: Pose, tol: float = 1e-9) -> bool:
 @pytest.mark.parametrize("storage", STORAGES)
 def test_each_storage_reads_as_the_run_it_was_made_from(bags, storage, topic):
     from agents.rosbag import RosbagSource
-    from agents.sources import ImageEvent, PoseEvent
+    from fleet.source import ImageEvent, PoseEvent
 
     src = RosbagSource("t", bags[storage], image_topic=topic)
     events = list(src.events())
@@ -227,7 +227,7 @@ def test_each_storage_reads_as_the_run_it_was_made_from(bags, storage, topic):
 def test_pose_types_and_raw_encodings(tmp_path, pose_type, raw_encoding):
     """PoseStamped / PoseWithCovarianceStamped already in the map (no /tf needed); bgr8 and mono8 images."""
     from agents.rosbag import RosbagSource
-    from agents.sources import ImageEvent, PoseEvent
+    from fleet.source import ImageEvent, PoseEvent
 
     bag = write_bag(tmp_path / "b", "sqlite3", map_odom=False, pose_type=pose_type, raw_encoding=raw_encoding)
     src = RosbagSource("t", bag, image_topic=RAW)
@@ -245,7 +245,7 @@ def test_pose_types_and_raw_encodings(tmp_path, pose_type, raw_encoding):
 
 def test_ambiguous_topics_are_listed_and_bag_info_shows_the_choice(bags, capsys):
     from agents.rosbag import BagError, RosbagSource
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     with pytest.raises(BagError, match="2 image topics, choose one with --image-topic") as e:
         RosbagSource("t", bags["mcap"])
@@ -374,8 +374,8 @@ def test_cli_replay_of_a_bag_publishes_header_stamps_and_the_jpeg_bytes(bags, ro
 
 def test_sim_export_as_a_ros2_bag_reads_as_the_native_export(tmp_path, cfg):
     from agents.rosbag import RosbagSource
-    from agents.sources import McapSource
     from fleet import config
+    from store.mcap_source import McapSource
 
     conf = config.load(cfg)
     native, bag = tmp_path / "native.mcap", tmp_path / "bag"
@@ -420,8 +420,8 @@ def _native_query(path: Path) -> Path:
 def test_bag_replays_give_the_reports_of_the_native_run(tmp_path_factory, router, write_fleet, collect):
     from detector import service
     from fleet import bus, keys, messages
+    from fleetwatch.rosbag_run import import_bag, replay_bag
     from store import replay, serve
-    from store.rosbag_run import import_bag, replay_bag
 
     d = tmp_path_factory.mktemp("e2e")
     robots = {"native": "r1", "sqlite3": "r2", "mcap": "r3", "mcap-file": "r4", "ros1": "r5"}

@@ -2,16 +2,22 @@
 
     fleetwatch store record --robot r1 --out runs/r1_clean.mcap [--duration S]
     fleetwatch store export --site office --seed 1 --robot r1 --out runs/r1_clean.mcap [--kind reference]
-    fleetwatch store import BAG --robot r1 --out runs/r1_clean.mcap   (a ROS bag, ``store/rosbag_run.py``)
+    fleetwatch store export ... --format ros2-mcap|ros2-sqlite3       (a ROS 2 bag, ``agents/rosbag_write.py``)
+    fleetwatch store import BAG --robot r1 --out runs/r1_clean.mcap   (a ROS bag, ``fleetwatch/rosbag_run.py``)
     fleetwatch store serve  (the reference store service, ``store/serve.py``)
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
+
+from fleet.bus import BusError
+from fleet.source import SourceError
+from fleetwatch import args as common
+from fleetwatch.procs import stop_on_signals
+from store import record, serve
 
 log = logging.getLogger(__name__)
 
@@ -19,30 +25,24 @@ log = logging.getLogger(__name__)
 def _configure_record(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", required=True, help="robot id (as in fleet.toml)")
     p.add_argument("--out", required=True, help="MCAP file to write")
-    p.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
+    common.add_bus_arguments(p)
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: Ctrl-C)")
-    p.add_argument("--connect", action="append", default=None, metavar="EP", help="router endpoint")
     p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
 
 
 def _run_record(args: argparse.Namespace) -> int:
-    from fleet import config, procs
-    from store.record import record
-
-    conf = config.load(args.config)
+    conf = common.load_config(args)
     conf.robot(args.robot)  # a ConfigError before anything is opened
     try:
-        with procs.stop_on_signals() as stop:
-            counts = record(conf, args.robot, args.out, connect=args.connect, duration=args.duration,
-                            stop_event=stop, views=not args.wire_only)
+        with stop_on_signals() as stop:
+            counts = record.record(conf, args.robot, args.out, duration=args.duration, stop_event=stop,
+                                   views=not args.wire_only, **common.bus_overrides(args))
+    except BusError as e:
+        print(f"fleetwatch store record: {e}", file=sys.stderr)
+        return 1
     except OSError as e:
         print(f"fleetwatch store record: cannot write {args.out}: {e}", file=sys.stderr)
         return 1
-    except Exception as e:
-        if type(e).__name__ == "ZError":
-            print(f"fleetwatch store record: cannot join the bus: {e}", file=sys.stderr)
-            return 1
-        raise
     print(f"{args.out}: {counts.frames} frames, {counts.poses} poses, {counts.bad} bad messages skipped")
     return 0
 
@@ -57,7 +57,7 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", required=True, help="robot id whose cameras (fleet.toml) render the run")
     p.add_argument("--kind", choices=("reference", "query"), default="reference")
     p.add_argument("--out", required=True, help="MCAP file to write (a ROS 2 bag directory with --format ros2-*)")
-    p.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
+    common.add_config_argument(p)
     p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg")
     p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
     p.add_argument("--format", choices=("mcap", "ros2-mcap", "ros2-sqlite3"), default="mcap",
@@ -66,11 +66,9 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> int:
-    from agents.sources import SourceError
-    from fleet import config
-    from store.record import write_sim_run
+    from fleetwatch.sources import write_sim_run
 
-    conf = config.load(args.config)
+    conf = common.load_config(args)
     robot = conf.robot(args.robot)
     if args.format != "mcap":
         from agents.rosbag_write import write_sim_bag
@@ -97,28 +95,69 @@ def _run_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_import(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bag", help="ROS 2 bag directory, .mcap or .db3 file, or ROS 1 .bag file")
+    p.add_argument("--robot", required=True, help="robot id (as in fleet.toml) whose clean run this is")
+    p.add_argument("--out", required=True, help="fleetwatch run file (MCAP) to write")
+    common.add_config_argument(p)
+    p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg",
+                   help="frame encoding for raw bag images (compressed ones pass through when they agree)")
+    p.add_argument("--camera", default=None, help="camera name (default: from the image topic)")
+    p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
+    common.add_ros_arguments(p)
+
+
+def _run_import(args: argparse.Namespace) -> int:
+    from fleetwatch.rosbag_run import import_bag
+
+    conf = common.load_config(args)
+    conf.robot(args.robot)  # a ConfigError before the bag is opened
+    options = common.ros_options(args)
+    if args.camera:
+        options["camera"] = args.camera
+    try:
+        counts = import_bag(conf, args.bag, args.robot, args.out, options=options, encoding=args.encoding,
+                            views=not args.wire_only, progress=sys.stderr.isatty())
+    except SourceError as e:
+        print(f"fleetwatch store import: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"fleetwatch store import: cannot write {args.out}: {e}", file=sys.stderr)
+        return 1
+    print(f"{args.out}: {counts.frames} frames, {counts.poses} poses ({counts.skipped} frames skipped)")
+    return 0
+
+
+def _configure_serve(p: argparse.ArgumentParser) -> None:
+    common.add_bus_arguments(p)
+    p.add_argument("--run", action="append", default=[], metavar="FILE.mcap",
+                   help="a clean run to serve (repeatable; default: store.runs of the config)")
+    p.add_argument("--lazy", action="store_true", help="extract features on first query instead of before serving")
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    conf = common.load_config(args)
+    try:
+        with stop_on_signals() as stop:
+            return serve.main(conf, args.run or None, stop, serve_conf={"eager": not args.lazy},
+                              **common.bus_overrides(args))
+    except serve.StoreError as e:
+        print(f"fleetwatch store serve: {e}", file=sys.stderr)
+        return 1
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="store_command", metavar="ACTION")
-    p = sub.add_parser("record", help="record a robot's frames and poses from the bus to MCAP")
-    _configure_record(p)
-    p.set_defaults(_store_run=_run_record)
-    p = sub.add_parser("export", help="write a simulated run straight to MCAP (no bus)")
-    _configure_export(p)
-    p.set_defaults(_store_run=_run_export)
-    from store import rosbag_run
-
-    p = sub.add_parser("import", help="convert a ROS 1 / ROS 2 bag into a clean run (MCAP) for the store")
-    rosbag_run.configure_import(p)
-    p.set_defaults(_store_run=rosbag_run.run_import)
-    try:
-        serve = importlib.import_module("store.serve")
-    except ModuleNotFoundError as e:
-        if e.name != "store.serve":
-            raise
-        return
-    p = sub.add_parser("serve", help="serve reference keyframes and calibration on the bus")
-    serve.configure_serve(p)
-    p.set_defaults(_store_run=serve.run_serve)
+    for name, help_, conf_fn, run_fn in (
+        ("record", "record a robot's frames and poses from the bus to MCAP", _configure_record, _run_record),
+        ("export", "write a simulated run straight to MCAP (no bus)", _configure_export, _run_export),
+        ("import", "convert a ROS 1 / ROS 2 bag into a clean run (MCAP) for the store", _configure_import,
+         _run_import),
+        ("serve", "serve reference keyframes and calibration on the bus", _configure_serve, _run_serve),
+    ):
+        p = sub.add_parser(name, help=help_)
+        conf_fn(p)
+        p.set_defaults(_store_run=run_fn)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -3,7 +3,7 @@
 Prints the topic table, then the selection (image, pose and camera-info topics, camera frame, base and
 map frames, intrinsics, extrinsics) with the flags given, or why there is none (an ambiguous choice lists
 the candidates). Exit 0 when the bag can be read (even if a choice is needed), 2 when it cannot or when
-the flags given name topics or frames that do not work.
+the flags given name topics or frames that do not work. (The bag reading is ``agents.rosbag``'s.)
 """
 
 from __future__ import annotations
@@ -11,20 +11,19 @@ from __future__ import annotations
 import argparse
 import sys
 
+from agents.rosbag import BagError, RosbagSource, format_topics, open_reader, topics
+from fleetwatch import args as common
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from agents.rosbag import add_arguments
-
     sub = parser.add_subparsers(dest="bag_command", metavar="ACTION")
     p = sub.add_parser("info", help="list a bag's topics and the ones fleetwatch would read")
     p.add_argument("bag", help="ROS 2 bag directory, .mcap or .db3 file, or ROS 1 .bag file")
-    add_arguments(p)
+    common.add_ros_arguments(p)
 
 
 def info(path: str, options: dict[str, str]) -> tuple[str, bool]:
     """(report text, usable as asked); ``BagError`` when the bag cannot be read at all."""
-    from agents.rosbag import BagError, RosbagSource, format_topics, open_reader, topics
-
     reader = open_reader(path)
     try:
         infos = topics(reader)
@@ -52,13 +51,11 @@ def info(path: str, options: dict[str, str]) -> tuple[str, bool]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from agents.rosbag import BagError, args_options
-
     if getattr(args, "bag_command", None) != "info":
         print("fleetwatch bag: choose an action: info", file=sys.stderr)
         return 2
     try:
-        text, ok = info(args.bag, args_options(args))
+        text, ok = info(args.bag, common.ros_options(args))
     except BagError as e:
         print(f"fleetwatch bag info: {e}", file=sys.stderr)
         return 2

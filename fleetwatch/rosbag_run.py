@@ -1,5 +1,8 @@
 """ROS bags into fleetwatch runs: ``fleetwatch store import BAG --robot R --out RUN.mcap`` and ``fleetwatch
-replay BAG``.
+replay BAG`` (the commands: ``fleetwatch.commands.store``, ``fleetwatch.commands.replay``).
+
+Why at the composition root: a bag is read by the agents' side (``agents.rosbag``), written into a run
+by the store's (``store.mcap_io``) and replayed through the agent's loop — neither package imports the other.
 
 - **import** converts a bag (``agents.rosbag``) into a fleetwatch run file (``store.mcap_io``): the frames
   as the agent would publish them (JPEG bags pass through byte-identical), the base poses in the map, and
@@ -14,17 +17,22 @@ replay BAG``.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import os
-import sys
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from agents import agent
+from agents.rosbag import RosbagSource
+from fleet.conf import ConfigError
 from fleet.config import FleetConfig
+from fleet.messages import PoseMsg
+from fleet.source import ImageEvent, PoseEvent, SourceError, make_frame
+from store.mcap_io import RunWriter
 
 log = logging.getLogger(__name__)
 
@@ -44,20 +52,14 @@ def import_bag(conf: FleetConfig, bag: str | Path, robot_id: str, out: str | Pat
     Raises ``agents.rosbag.BagError`` (bad bag, topic or frame) or ``SourceError`` (a camera the robot
     does not have); nothing is left at ``out`` (nor its ``.partial``) then.
     """
-    from agents.agent import camera_map, default_conf, make_frame, robot_cameras
-    from agents.rosbag import RosbagSource
-    from agents.sources import ImageEvent, PoseEvent, SourceError
-    from fleet.messages import PoseMsg
-    from store.mcap_io import RunWriter
-
     robot = conf.robot(robot_id)
-    src = RosbagSource(f"rosbag:{bag}", bag, cameras=robot_cameras(robot), progress=progress, **(options or {}))
-    cam = camera_map(src, robot, src.camera)
+    src = RosbagSource(f"rosbag:{bag}", bag, cameras=agent.robot_cameras(robot), progress=progress,
+                       **(options or {}))
+    cam = agent.camera_map(src, robot, src.camera)
     cam_conf = next(c for c in robot.cameras if c.name == cam)
     model, ext = src.cameras.get(src.camera, (cam_conf.intrinsics, None))
     if ext is None:
         ext = src.extrinsics
-    aconf = dict(default_conf, encoding=encoding)
     out = Path(out)
     partial = out.with_name(out.name + ".partial")
     meta = {"robot_id": robot_id, "kind": "rosbag-import", "bag": str(bag), "image_topic": src.selection.image.name,
@@ -78,7 +80,7 @@ def import_bag(conf: FleetConfig, bag: str | Path, robot_id: str, out: str | Pat
                     pose_seq += 1
                 elif isinstance(ev, ImageEvent):
                     try:
-                        frame = make_frame(ev, robot_id, cam, seq, ev.stamp, aconf)
+                        frame = make_frame(ev, robot_id, cam, seq, ev.stamp, encoding=encoding)
                     except (ValueError, SourceError) as e:
                         log.warning("%s: skipping frame at %.3f: %s", bag, ev.stamp, e)
                         counts.skipped += 1
@@ -98,8 +100,6 @@ def import_bag(conf: FleetConfig, bag: str | Path, robot_id: str, out: str | Pat
 
 def replay_robot(conf: FleetConfig, bag: str | Path, as_robot: str | None) -> str:
     """The robot a bag is published as: ``--as``, else the only robot of ``fleet.toml``."""
-    from fleet.conf import ConfigError
-
     if as_robot is not None:
         conf.robot(as_robot)
         return as_robot
@@ -110,86 +110,18 @@ def replay_robot(conf: FleetConfig, bag: str | Path, as_robot: str | None) -> st
 
 
 def replay_bag(conf: FleetConfig, bag: str | Path, robot_id: str, *, rate: float | None = 1.0,
-               loop: bool = False, options: dict[str, str] | None = None, connect: list[str] | None = None,
-               stop_event: threading.Event | Any = None, wait_subscribers_s: float = 0.0,
-               progress: bool = False) -> Any:
+               loop: bool = False, options: dict[str, str] | None = None, connect: Sequence[str] | None = None,
+               listen: Sequence[str] | None = None, stop_event: threading.Event | Any = None,
+               wait_subscribers_s: float = 0.0, progress: bool = False) -> agent.AgentCounts:
     """Publish ``bag`` as robot ``robot_id`` (``rate`` None = as fast as possible); returns ``AgentCounts``.
 
     Header stamps are published as they are; a looped replay maps them onto the wall clock instead, so
     stamps keep increasing across passes.
     """
-    from agents import agent
-    from agents.rosbag import RosbagSource
-
     robot = conf.robot(robot_id)
     src = RosbagSource(f"rosbag:{bag}", bag, cameras=agent.robot_cameras(robot), progress=progress,
                        **(options or {}))
     aconf = {"frame_congestion": "block", "pose_congestion": "block", "restamp": loop, "loop": loop,
              "rate_scale": math.inf if rate is None else float(rate), "wait_subscribers_s": wait_subscribers_s}
-    return agent.main(conf, robot_id, src, agent_conf=aconf, connect=connect, stop_event=stop_event)
-
-
-def run_replay(args: argparse.Namespace) -> int:
-    """``fleetwatch replay BAG`` (called by ``store.replay.run`` when its file is a bag)."""
-    from agents.rosbag import args_options
-    from agents.sources import SourceError
-    from fleet import config, procs
-
-    conf = config.load(args.config)
-    if args.robot:
-        print(f"fleetwatch replay: {args.file} is a bag, which holds one robot: name it with --as, not --robot",
-              file=sys.stderr)
-        return 2
-    robot_id = replay_robot(conf, args.file, args.as_robot)
-    try:
-        with procs.stop_on_signals() as stop:
-            counts = replay_bag(conf, args.file, robot_id, rate=args.rate, loop=args.loop, options=args_options(args),
-                                connect=args.connect, stop_event=stop, wait_subscribers_s=args.wait_subscribers,
-                                progress=sys.stderr.isatty())
-    except SourceError as e:
-        print(f"fleetwatch replay: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:
-        if type(e).__name__ == "ZError":
-            print(f"fleetwatch replay: cannot join the bus: {e}", file=sys.stderr)
-            return 1
-        raise
-    log.info("replayed %s as %s: %d frames, %d poses", args.file, robot_id, counts.frames, counts.poses)
-    return 0
-
-
-def configure_import(p: argparse.ArgumentParser) -> None:
-    from agents.rosbag import add_arguments
-
-    p.add_argument("bag", help="ROS 2 bag directory, .mcap or .db3 file, or ROS 1 .bag file")
-    p.add_argument("--robot", required=True, help="robot id (as in fleet.toml) whose clean run this is")
-    p.add_argument("--out", required=True, help="fleetwatch run file (MCAP) to write")
-    p.add_argument("--config", default="fleet.toml", help="fleet config (default: fleet.toml)")
-    p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg",
-                   help="frame encoding for raw bag images (compressed ones pass through when they agree)")
-    p.add_argument("--camera", default=None, help="camera name (default: from the image topic)")
-    p.add_argument("--wire-only", action="store_true", help="leave out the Foxglove views (half the size)")
-    add_arguments(p)
-
-
-def run_import(args: argparse.Namespace) -> int:
-    from agents.rosbag import args_options
-    from agents.sources import SourceError
-    from fleet import config
-
-    conf = config.load(args.config)
-    conf.robot(args.robot)  # a ConfigError before the bag is opened
-    options = args_options(args)
-    if args.camera:
-        options["camera"] = args.camera
-    try:
-        counts = import_bag(conf, args.bag, args.robot, args.out, options=options, encoding=args.encoding,
-                            views=not args.wire_only, progress=sys.stderr.isatty())
-    except SourceError as e:
-        print(f"fleetwatch store import: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"fleetwatch store import: cannot write {args.out}: {e}", file=sys.stderr)
-        return 1
-    print(f"{args.out}: {counts.frames} frames, {counts.poses} poses ({counts.skipped} frames skipped)")
-    return 0
+    return agent.main(conf, robot_id, src, agent_conf=aconf, connect=connect, listen=listen,
+                      stop_event=stop_event)
