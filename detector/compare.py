@@ -10,9 +10,10 @@ reason (no pose yet, corrupt JPEG, no reference near this pose, store silent): n
 candidates, the frame is compared with the next candidate too, and a region is kept only if a region of
 that second comparison overlaps it (IoU ≥ ``confirm_iou`` or ≥ half of the smaller box). A "change" that
 only one reference disagrees with — a reference frame with motion blur, a person walking through the
-clean run, a bad registration — is dropped. When the second comparison cannot be made, the first one's
-regions stand (one reference is all there is). The extra comparison runs only for frames with regions,
-so change-free frames cost one comparison.
+clean run, a bad registration — is dropped. A region outside the second reference's overlap (the other
+view does not see that place) is neither confirmed nor refuted and stands; when the second comparison
+cannot be made at all, the first one's regions stand (one reference is all there is). The extra
+comparison runs only for frames with regions, so change-free frames cost one comparison.
 """
 
 from __future__ import annotations
@@ -55,17 +56,30 @@ class PipelineLike(Protocol):
                 query_feats: Features | None, delta: float) -> Report: ...
 
 
-def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float) -> list[Region]:
-    """The regions that a region of the other comparison shows too: box IoU ≥ ``iou``, or an overlap that
-    covers half of the smaller box."""
-    if not regions or not others:
+def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
+              other_overlap: Sequence[tuple[int, int]] = ()) -> list[Region]:
+    """The regions that a region of the other comparison shows too (box IoU ≥ ``iou``, or an overlap that
+    covers half of the smaller box), and those the other comparison could not see: a region whose box
+    centre lies outside ``other_overlap`` (the other reference's overlap polygon in query pixels; empty =
+    unknown, everything counts as seen) is neither confirmed nor refuted, so it stands."""
+    if not regions:
         return []
-    a = [r.bbox for r in regions]
-    b = [s.bbox for s in others]
-    inter = box_intersection(a, b)
-    smaller = np.minimum(box_area(a)[:, None], box_area(b)[None, :])
-    same = (inter > 0) & ((box_iou(a, b) >= iou) | (inter >= 0.5 * smaller))
-    return [r for r, hit in zip(regions, same.any(axis=1), strict=True) if hit]
+    seen = np.ones(len(regions), bool)
+    if len(other_overlap) >= 3:
+        import cv2
+
+        poly = np.asarray(other_overlap, np.float32).reshape(-1, 1, 2)
+        for i, r in enumerate(regions):
+            cx, cy = (r.bbox[0] + r.bbox[2]) / 2, (r.bbox[1] + r.bbox[3]) / 2
+            seen[i] = cv2.pointPolygonTest(poly, (float(cx), float(cy)), False) >= 0
+    hit = np.zeros(len(regions), bool)
+    if others:
+        a = [r.bbox for r in regions]
+        b = [s.bbox for s in others]
+        inter = box_intersection(a, b)
+        smaller = np.minimum(box_area(a)[:, None], box_area(b)[None, :])
+        hit = ((inter > 0) & ((box_iou(a, b) >= iou) | (inter >= 0.5 * smaller))).any(axis=1)
+    return [r for r, h, v in zip(regions, hit, seen, strict=True) if h or not v]
 
 
 class StoreClient:
@@ -231,7 +245,7 @@ class FrameComparison:
                 second = compare(other)
                 if second.status != "ok":
                     continue
-                keep = confirmed(report.regions, second.regions, float(self.sc["confirm_iou"]))
+                keep = confirmed(report.regions, second.regions, float(self.sc["confirm_iou"]), second.overlap)
                 confirmed_by = other.keyframe_id
                 report = msgspec.structs.replace(report, regions=keep)
                 break

@@ -49,6 +49,11 @@ default_conf: dict[str, Any] = {
     "panels": 8,  # worst frames drawn
     "cache_size": 64,  # reference frames whose image and features stay in memory
     "progress": True,  # tqdm bar on stderr
+    # multi-reference confirmation, as the detector service does it (detector.compare): a frame with regions
+    # is compared with the next of the top_k references by pose too, and only regions it confirms stay
+    "confirm": True,
+    "confirm_iou": 0.1,  # detector service's confirm_iou
+    "top_k": 3,  # references asked for per frame (the store's default top_k)
 }
 
 
@@ -68,6 +73,7 @@ class Job:
     load_ref: Callable[[], np.ndarray] | None = None
     reason: str = ""  # why no reference could be selected
     selection: dict[str, float] = field(default_factory=dict)  # distance / angle to the chosen reference
+    others: list[tuple[Any, Callable[[], np.ndarray]]] = field(default_factory=list)  # next references by pose
 
 
 class _LRU:
@@ -143,7 +149,7 @@ def build_jobs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[Job], list[Probl
             if pose is None:
                 job.reason = "no camera pose at the frame's timestamp (outside the trajectory or in a gap)"
             else:
-                cands = index.query(pose, conf["max_distance"], conf["max_angle_deg"], top_k=1)
+                cands = index.query(pose, conf["max_distance"], conf["max_angle_deg"], top_k=max(1, conf["top_k"]))
                 if not cands:
                     job.reason = (
                         f"no reference frame within {conf['max_distance']} m and {conf['max_angle_deg']}°"
@@ -154,6 +160,7 @@ def build_jobs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[Job], list[Probl
                     job.ref_key = ("ref", j)
                     job.load_ref = lambda j=j: ref.image(j)
                     job.selection = {"reference": float(j), "distance_m": c.distance, "angle_deg": c.angle_deg}
+                    job.others = [(("ref", keep[o.index]), lambda j=keep[o.index]: ref.image(j)) for o in cands[1:]]
             jobs.append(job)
     return jobs, problems, dict(counts)
 
@@ -264,6 +271,27 @@ def _score(job: Job, gt: GroundTruth, size: tuple[int, int], boxes: list, polygo
     )
 
 
+def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: Any, delta: float,
+             cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]], iou: float
+             ) -> tuple[Any, str]:
+    """The detector service's multi-reference confirmation (``detector.compare.confirmed``): the first of the
+    other references that can be compared keeps only the regions it shows too; none → the regions stand."""
+    import msgspec
+
+    from detector.compare import confirmed
+
+    for key, load in job.others:
+        try:
+            img, feats = cached(key, load)
+        except DatasetError:
+            continue
+        second = pipeline.compare(img, query, ref_feats=feats, query_feats=q_feats, delta=delta)
+        if second.status == "ok":
+            kept = confirmed(report.regions, second.regions, iou, second.overlap)
+            return msgspec.structs.replace(report, regions=kept), str(key[1])
+    return report, ""
+
+
 def make_pipeline(conf: dict[str, Any]) -> Any:
     from detector.pipeline import Pipeline
 
@@ -336,6 +364,9 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
             t = time.perf_counter()
             q_feats = timed_extract(query)
             report = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=delta)
+            if conf["confirm"] and report.status == "ok" and report.regions and job.others:
+                report, rec["confirmed_by"] = _confirm(pipeline, report, job, query, q_feats, delta, cached,
+                                                       float(conf["confirm_iou"]))
             timings["compare_total"].append((time.perf_counter() - t) * 1e3)
             for k, v in (report.timings_ms or {}).items():
                 timings[k].append(float(v))

@@ -11,8 +11,9 @@ Three methods (``conf["method"]``, chosen by the presets):
   3. **change evidence** (``detector.evidence``): the lighting-robust photometric change map of the query
      against the reference resampled by that registration; the dense-descriptor evidence of each cell;
   4. **regions** (``detector.regions``): watershed proposals on the change map, each verified by the
-     paper's unmatched-vs-matched keypoint rule, the mean change, a two-way "is it anywhere nearby in the other image" NCC test
-     and the descriptor evidence; one region per object.
+     paper's unmatched-vs-matched keypoint rule, the mean change, a two-way "is it anywhere nearby in
+     the other image" NCC test (which also decides added vs missing) and the descriptor evidence; one
+     region per object.
   Δ still decides what "matched" means for fitting the geometry; the region rule counts static matches
   of any confidence (a strict Δ would otherwise turn true matches into unmatched evidence).
 - ``homography`` (preset ``homography``): the first default, kept to measure against — one homography,
@@ -77,6 +78,9 @@ DEFAULT_CONF: dict[str, Any] = {
     # parallax method (registration.py): the k nearest static matches' residuals (within radius px) as each
     # cell's counterpart hypotheses; the chosen offsets median-filtered over smooth × smooth cells (1, 3 or 5)
     "registration": {"k": 8, "radius": 96.0, "smooth": 5},
+    # parallax method: when at least this share of the static matches follows the homography, the scene is
+    # planar for the comparison and the homography method runs instead (1.01 = never)
+    "planar_share": 0.85,
     "regions": dict(REGIONS_CONF),  # parallax method: proposals and their verification (regions.py)
     "photometric": {
         "enabled": True,  # dense comparison with the warped reference (needs a homography)
@@ -169,6 +173,7 @@ def _check_conf(c: dict[str, Any]) -> None:
     need(c["method"] in ("parallax", "homography", "paper"), "method", "'parallax', 'homography' or 'paper'")
     need(c["overlap"] in ("bbox", "geometric"), "overlap", "'bbox' or 'geometric'")
     need(c["method"] != "parallax" or c["overlap"] == "geometric", "overlap", "'geometric' for method 'parallax'")
+    need(num(c["planar_share"]) and 0 < c["planar_share"], "planar_share", "a number > 0 (> 1: never planar)")
     rg = c["registration"]
     if not (isinstance(rg["k"], int) and rg["k"] >= 0 and num(rg["radius"]) and rg["radius"] > 0
             and rg["smooth"] in (1, 3, 5)):
@@ -436,7 +441,10 @@ class Pipeline:
             if ov.homography is None:
                 return cannot_compare("no usable homography between the views (degenerate or folded fit)",
                                       **fields)
-            return self._compare_parallax(ref, query, rf, qf, matches, all_matches, ov, fields, timings, trace)
+            if self._planar(rf, qf, matches, all_matches, ov.homography) < c["planar_share"]:
+                return self._compare_parallax(ref, query, rf, qf, matches, all_matches, ov, fields, timings, trace)
+            # one homography explains the static scene (a plane, a pure rotation): no parallax to guard
+            # against, and the homography method's recall-oriented regions apply
         if c["guided"] and ov.homography is not None and all_matches is not None:
             ov.matches = self._guided(rf, qf, all_matches, ov.homography)
 
@@ -503,12 +511,25 @@ class Pipeline:
         timings["regions"] = (time.perf_counter() - t) * 1e3
         return Report(status="ok", regions=regions, **fields)
 
+    def _planar(self, rf: Features, qf: Features, matches: Matches, all_matches: Matches | None,
+                hmat: np.ndarray) -> float:
+        """Share of the static matches (epipolar or H consistent, any confidence) that H alone explains."""
+        from detector.registration import static_matches
+
+        px = float(self.conf["ransac_px"])
+        static, _ = static_matches(rf, qf, all_matches if all_matches is not None else matches, matches, hmat, px)
+        if len(static) == 0:
+            return 0.0
+        r = rf.keypoints[static.ref].reshape(-1, 1, 2).astype(np.float64)
+        err = np.linalg.norm(cv2.perspectiveTransform(r, hmat).reshape(-1, 2) - qf.keypoints[static.query], axis=1)
+        return float((err < px).mean())
+
     def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, matches: Matches,
                           all_matches: Matches | None, ov: Any, fields: dict[str, Any], timings: dict[str, float],
                           trace: Trace) -> Report:
         """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
         from detector.evidence import keypoint_status, photometric, warp_reference
-        from detector.regions import propose, select, suppress, verify
+        from detector.regions import propose, suppress, verify
         from detector.registration import register
 
         c = self.conf
@@ -542,7 +563,7 @@ class Pipeline:
         grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
         props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale)
-        kept = suppress(select(props), float(rc["nms_overlap"]))
+        kept = suppress(props, float(rc["nms_overlap"]))
         regions = [Region(kind=k.kind, source="change", bbox=self._scaled_box(k.mask, scale, scale, query.shape),
                           score=float(np.clip(k.change, 0, 1)), polygon=_polygon(k.mask, scale),
                           n_matched=k.n_matched, n_unmatched=k.n_unmatched) for k in kept]

@@ -5,11 +5,12 @@ the background between them joins into frame-sized components, and cutting them 
 (real dev set: only 31–40 % of the objects had a thresholded component at IoU ≥ 0.3, though 97 % were
 touched by one). So:
 
-1. **Proposals** (``propose``), at two levels: the connected components of the change map above ``low``
-   (holes filled: a flat object changes along its outline only), and inside them the watershed basins of
-   the smoothed map grown from its h-maxima (peaks at least ``prominence`` above their surroundings).
-   Each basin is one peak's region, so neighbouring objects part at the saddle between them (70–85 % of
-   the dev set's objects had a basin at IoU ≥ 0.3, at 20–40 proposals per frame).
+1. **Proposals** (``propose``): the watershed basins of the smoothed change map above ``low``, grown
+   from its h-maxima (peaks at least ``prominence`` above their surroundings). Each basin is one peak's
+   region, so neighbouring objects part at the saddle between them (70–85 % of the dev set's objects had
+   a basin at IoU ≥ 0.3, at 20–40 proposals per frame). Proposing the connected components as well
+   (holes filled, for large flat objects) was measured and dropped: dev F1 0.384 → 0.380, false alarms
+   per change-free frame 0 → 0.14, and boxes spilling over depth edges next to the object.
 2. **Verification** (``verify``): a proposal is a change only when
    - the paper's rule holds at region level on the side that holds the foreign thing: its unmatched
      keypoints number at least ``min_unmatched`` and outnumber its matched ones by ``margin`` ("matched" =
@@ -31,9 +32,8 @@ touched by one). So:
    imagery: on the simulator the same cues sit elsewhere (median descriptor evidence of true proposals
    0.37 in the office site, 0.79 in the warehouse), which is why the default preset scores lower there
    (BENCHMARKS.md).
-3. **One region per object** (``select``, ``suppress``): a component that passed stands for one object
-   unless two or more of its basins passed on their own (several objects side by side); of the rest, a
-   proposal overlapping a more changed one by more than ``nms_overlap`` of the smaller box goes.
+3. **One region per object** (``suppress``): a proposal overlapping a more changed one by more than
+   ``nms_overlap`` of the smaller box goes.
 """
 
 from __future__ import annotations
@@ -74,8 +74,6 @@ class Proposal:
     ncc: float = 1.0
     descriptor: float | None = None
     why: str = ""  # the first test it failed ("" = kept)
-    level: str = "basin"  # basin (one peak's watershed region) | component (a connected component, holes filled)
-    parent: int = -1  # for a basin: index of the component that holds it
 
 
 def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: float) -> list[Proposal]:
@@ -91,33 +89,22 @@ def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: flo
     markers, n = ndi.label(peaks.astype(bool) & (f > c["low"]))
     if n == 0:
         return []
-    above = f > c["low"]
-    basins = watershed(-f, markers, mask=above)
-    comps, _ = ndi.label(ndi.binary_fill_holes(above))  # a flat object changes along its outline only
+    labels = watershed(-f, markers, mask=f > c["low"])
     min_area = c["min_area"] * scale * scale
     out: list[Proposal] = []
-    index: dict[int, int] = {}
-    for level, labels in (("component", comps), ("basin", basins)):
-        for i, sl in enumerate(ndi.find_objects(labels), 1):
-            if sl is None:
-                continue
-            sub = labels[sl] == i
-            area = int(sub.sum())
-            if area < min_area or area > c["max_frac"] * f.size:
-                continue
-            ys, xs = np.nonzero(sub)
-            y0, x0 = sl[0].start, sl[1].start
-            box = (int(x0 + xs.min()), int(y0 + ys.min()), int(x0 + xs.max() + 1), int(y0 + ys.max() + 1))
-            mask = np.zeros(f.shape, bool)
-            mask[sl] = sub
-            parent = -1
-            if level == "basin":
-                parent = index.get(int(comps[y0 + ys[0], x0 + xs[0]]), -1)
-                if parent >= 0 and out[parent].box == box:
-                    continue  # the component is this one basin
-            else:
-                index[i] = len(out)
-            out.append(Proposal(mask, box, float(change[mask].mean()), level=level, parent=parent))
+    for i, sl in enumerate(ndi.find_objects(labels), 1):
+        if sl is None:
+            continue
+        sub = labels[sl] == i
+        area = int(sub.sum())
+        if area < min_area or area > c["max_frac"] * f.size:
+            continue
+        ys, xs = np.nonzero(sub)
+        y0, x0 = sl[0].start, sl[1].start
+        box = (int(x0 + xs.min()), int(y0 + ys.min()), int(x0 + xs.max() + 1), int(y0 + ys.max() + 1))
+        mask = np.zeros(f.shape, bool)
+        mask[sl] = sub
+        out.append(Proposal(mask, box, float(change[mask].mean())))
     return out
 
 
@@ -179,27 +166,6 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
             fails += soft
         p.why = "; ".join(fails)
     return props
-
-
-def select(props: list[Proposal]) -> list[Proposal]:
-    """One region per object across the two proposal levels: a component that passed stands for itself unless
-    two or more of its basins passed too (then those are separate objects); a component that failed leaves
-    its passing basins."""
-    kids: dict[int, list[Proposal]] = {}
-    for p in props:
-        if p.level == "basin" and not p.why and p.parent >= 0:
-            kids.setdefault(p.parent, []).append(p)
-    out = []
-    for i, p in enumerate(props):
-        if p.level == "component":
-            k = kids.get(i, [])
-            if not p.why and len(k) <= 1:
-                out.append(p)
-            else:
-                out += k
-        elif p.parent < 0 and not p.why:
-            out.append(p)
-    return out
 
 
 def suppress(props: list[Proposal], overlap: float) -> list[Proposal]:

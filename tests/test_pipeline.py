@@ -200,7 +200,7 @@ def test_bad_config_values():
         Pipeline(backend="surf")
     with pytest.raises(ConfigError, match="unknown segmenter"):
         Pipeline(conf={"segmenter": "sam"}, backend="sift")
-    assert set(PRESETS) == {"paper", "default"}
+    assert set(PRESETS) == {"paper", "default", "homography"}
 
 
 # --- the stages on their own ------------------------------------------------------------------------

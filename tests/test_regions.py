@@ -9,7 +9,7 @@ import pytest
 
 from detector.features import Features, Matches
 from detector.pipeline import Pipeline
-from detector.regions import DEFAULT_CONF, best_ncc, propose, select, suppress
+from detector.regions import DEFAULT_CONF, best_ncc, propose, suppress
 from detector.registration import register, static_matches
 from fleet.conf import ConfigError
 
@@ -65,21 +65,15 @@ def _blob(shape, cx, cy, r, v):
     return v * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r))
 
 
-def test_two_objects_joined_by_background_change_are_two_proposals_under_one_component():
+def test_two_objects_joined_by_background_change_are_two_proposals():
     shape = (240, 320)
+    yy, xx = np.mgrid[0:240, 0:320]
     change = np.maximum(_blob(shape, 100, 120, 12, 0.95), _blob(shape, 160, 120, 12, 0.95))
-    change = np.maximum(change, np.where(np.abs(np.mgrid[0:240, 0:320][0] - 120) < 4, 0.5, 0) * (
-        (np.mgrid[0:240, 0:320][1] > 100) & (np.mgrid[0:240, 0:320][1] < 160)))  # a ridge between them
+    change = np.maximum(change, np.where((np.abs(yy - 120) < 4) & (xx > 100) & (xx < 160), 0.5, 0))  # a ridge
     props = propose(change.astype(np.float32), np.ones(shape, bool), dict(DEFAULT_CONF), 0.5)
-    comps = [p for p in props if p.level == "component"]
-    basins = [p for p in props if p.level == "basin"]
-    assert len(comps) == 1 and len(basins) == 2
-    assert all(b.parent == props.index(comps[0]) for b in basins)
-    # both basins pass: two objects; only the component passes: one object
-    assert select(props) and {p.level for p in select(props)} == {"basin"}
-    for b in basins:
-        b.why = "failed"
-    assert [p.level for p in select(props)] == ["component"]
+    assert len(props) == 2
+    centres = sorted((p.box[0] + p.box[2]) / 2 for p in props)
+    assert abs(centres[0] - 100) < 15 and abs(centres[1] - 160) < 15
 
 
 def test_suppress_keeps_the_most_changed_of_overlapping_regions():

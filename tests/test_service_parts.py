@@ -142,6 +142,13 @@ def test_confirmation_keeps_regions_the_other_reference_shows_too():
     assert confirmed(first, [], 0.1) == [] and confirmed([], second, 0.1) == []
 
 
+def test_a_region_the_other_reference_cannot_see_stands():
+    first = [region((0, 0, 10, 10)), region((300, 300, 320, 320))]
+    overlap = [(0, 0), (100, 0), (100, 100), (0, 100)]  # the second view covers only the top-left corner
+    assert confirmed(first, [], 0.1, overlap) == [first[1]]  # refuted inside its view, unseen outside
+    assert confirmed(first, [region((2, 2, 12, 12))], 0.1, overlap) == first
+
+
 def test_problems_are_counted_every_time_and_logged_rarely(caplog):
     stats = ServiceStats("d1", ["r1"])
     with caplog.at_level("WARNING", logger="detector.publish"):
