@@ -56,7 +56,7 @@ def precompute(robots: int, frames: int) -> dict[str, list[messages.AnomalyRepor
     for r in range(robots):
         cx, cy = (r % 4) * 12.0, (r // 4) * 12.0
         boxes = [syn.Box(cx, cy, label="box"), syn.Box(cx + 1.5, cy - 1.0, kind="missing"),
-                 syn.Box(cx - 1.2, cy + 1.4, kind="cluster")]
+                 syn.Box(cx - 1.2, cy + 1.4, source="cluster")]
         reps = []
         for i in range(frames):
             base = syn.orbit(cx, cy, 4.0, float(i), period=float(frames), phase=r)

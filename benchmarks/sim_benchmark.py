@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -64,10 +65,12 @@ def methods(backends: list[str] | None) -> list[tuple[str, str, str | None]]:
 
     out: list[tuple[str, str, str | None]] = [("paper", "paper", None), ("default", "default", None),
                                               ("homography", "homography", None)]  # the first default
+    # the paper preset with superpixels standing in for Mask R-CNN (the stand-in it had before): only by --only
+    extra = [("paper + regions", "paper+regions", None)]
     for b in backends if backends is not None else list(BACKENDS):
         if b != DEFAULT_CONF["backend"]:  # the default preset's own backend is the "default" row
             out.append((f"default + {b}", "default", b))
-    return out
+    return out + extra
 
 
 def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, limit: int, threads: int,
@@ -84,8 +87,13 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
     cv2.setNumThreads(threads)
     conf = {"preset": preset, "backend": backend, "limit": limit, "progress": False, "delta_subset": sweep,
             "panels": 6}
+    pconf: dict[str, Any] = {}
+    if "+" in preset:  # "paper+regions": a preset with another segmenter
+        preset, seg = preset.split("+", 1)
+        pconf["segmenter"] = seg
+        conf["preset"] = preset
     try:
-        pipeline = make_pipeline({"preset": preset, "backend": backend, "pipeline": {}})
+        pipeline = make_pipeline({"preset": preset, "backend": backend, "pipeline": pconf})
     except (ConfigError, ImportError, FileNotFoundError, OSError) as e:
         return {"available": False, "reason": str(e).splitlines()[0][:200]}
     scores, trivial, per = [], [], {}
@@ -101,6 +109,7 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
         ms.append((r["timings_ms"].get("compare_total", {}).get("total", 0.0),
                    r["extract_ms"].get("total", 0.0), r["timings_ms"].get("compare_total", {}).get("n", 0)))
         per[ds.name] = {"delta": r["delta"], "delta_source": r["delta_source"], "f1": r["metrics"]["object"]["f1"],
+                        "eps": (r.get("calibration") or {}).get("eps"),
                         "frames": r["frames_scored"], "cannot_compare": r["cannot_compare"],
                         "problems": len(r["problems"])}
     n_cmp = sum(n for _, _, n in ms)
@@ -108,6 +117,8 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
 
     return {
         "available": True, "backend": pipeline.backend.name,
+        # eps is calibrated per dataset (camera): its value is in the per-dataset table, not here
+        "components": re.sub(r"eps [0-9.]+ px", "eps calibrated per dataset", getattr(pipeline, "components", "")),
         "pooled": summarize(scores), "trivial": summarize(trivial, by_group=False),
         "per_dataset": per, "cannot_compare": cannot, "wall_s": wall,
         "ms_per_frame": (sum(a for a, _, _ in ms) / n_cmp) if n_cmp else None,
@@ -119,28 +130,32 @@ def table(results: dict[str, dict[str, Any]], n_frames: int, command: str) -> st
     lines = [f"Command: `{command}`", "",
              f"{n_frames} scored query frames pooled over all datasets; object-level scores are one-to-one box "
              "matching at IoU ≥ 0.3 (definitions: `fleetwatch eval`'s report.md).", "",
-             "| method | backend | P | R | F1 | frame acc. | false alarms / change-free frame | pixel IoU "
-             "| tolerant F1 | cannot compare | ms / frame (compare) | peak RSS MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| method | backend | P | R | F1 | frame acc. | false regions / frame | false alarms / change-free frame "
+             "| pixel IoU | tolerant F1 | cannot compare | ms / frame (compare) | peak RSS MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     trivial = None
     for label, r in results.items():
         if not r.get("available"):
-            lines.append(f"| {label} | not available: {r.get('reason', '?')} |" + " |" * 10)
+            lines.append(f"| {label} | not available: {r.get('reason', '?')} |" + " |" * 11)
             continue
         m = r["pooled"]
         trivial = trivial or r["trivial"]
         ms = "–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.0f}"
         lines.append(
             f"| {label} | {r['backend']} | {fmt(m['object']['precision'])} | {fmt(m['object']['recall'])} | "
-            f"{fmt(m['object']['f1'])} | {fmt(m['frame_accuracy'], True)} | "
+            f"{fmt(m['object']['f1'])} | {fmt(m['frame_accuracy'], True)} | {fmt(m.get('false_regions_per_frame'))} | "
             f"{fmt(m['false_alarms_per_change_free_frame'])} | {fmt(m['pixel']['iou'])} | {fmt(m['tolerant']['f1'])} | "
             f"{r['cannot_compare']} | {ms} | {r['peak_rss_mb']:.0f} |")
     if trivial:
         t = trivial
         lines.append(f"| trivial: one full-frame box | – | {fmt(t['object']['precision'])} | "
                      f"{fmt(t['object']['recall'])} | {fmt(t['object']['f1'])} | {fmt(t['frame_accuracy'], True)} | "
+                     f"{fmt(t.get('false_regions_per_frame'))} | "
                      f"{fmt(t['false_alarms_per_change_free_frame'])} | {fmt(t['pixel']['iou'])} | "
                      f"{fmt(t['tolerant']['f1'])} | – | – | – |")
+    ran = [f"- {label}: {r['components']}" for label, r in results.items() if r.get("components")]
+    if ran:
+        lines += ["", "Components that ran:", *ran]
     return "\n".join(lines)
 
 
@@ -153,10 +168,13 @@ def breakdown(label: str, r: dict[str, Any]) -> str:
         for k, v in m[key].items():
             lines.append(f"| {title}: {k} | {fmt(v['recall'])} | {v['n']} |")
     lines += ["", *group_table(m)]
-    lines += ["", "| dataset | Δ | Δ source | F1 | frames | cannot compare |", "|---|---|---|---|---|---|"]
+    lines += ["", "| dataset | Δ | Δ source | DBSCAN eps px | F1 | frames | cannot compare |",
+              "|---|---|---|---|---|---|---|"]
     for name, d in r["per_dataset"].items():
         cc = "; ".join(f"{k}: {n}" for k, n in d["cannot_compare"].items()) or "0"
-        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {fmt(d['f1'])} | {d['frames']} | {cc} |")
+        eps = "–" if d.get("eps") is None else f"{d['eps']:.2f}"
+        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {eps} | {fmt(d['f1'])} | {d['frames']} "
+                     f"| {cc} |")
     return "\n".join(lines)
 
 

@@ -67,7 +67,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "segmenter_conf": None,  # segmenter settings (None = its defaults)
     "margin": 1,  # instance rule: n_unmatched − n_matched ≥ margin → anomalous instance
     "min_pts": 5,  # DBSCAN minPts (paper: 5)
-    "eps": None,  # DBSCAN eps in px; None = knee of the k-distance curve
+    "eps": None,  # DBSCAN eps in px (the camera's calibration); None = k-distance knee of the reference frame
     "eps_max": 0.05,  # cap on eps as a share of the image diagonal; None = no cap (paper)
     "missing": True,  # the symmetric pass: removed objects from unmatched reference points
     "min_keypoints": 16,  # fewer keypoints in either image → cannot_compare (blank / textureless)
@@ -109,14 +109,21 @@ DEFAULT_CONF: dict[str, Any] = {
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The paper, faithfully: bbox overlap, instance rule with margin 1, DBSCAN minPts 5 with knee eps, no
-    # missing pass, no geometric or photometric check. Mask R-CNN needs torchvision and COCO weights that
-    # no registry ships, so the weights-free class-agnostic ``regions`` segmenter stands in; pass
-    # ``segmenter="maskrcnn"`` with ``segmenter_conf={"weights": ...}`` to run the paper's segmenter.
+    # The paper: bbox overlap, instance rule with margin 1, DBSCAN minPts 5 with the camera's calibrated
+    # eps, no missing pass, no geometric or photometric check. Its components run when their weights are
+    # named: backend ``superpoint-superglue`` (``backend_conf={"weights_dir": ...}``) and segmenter
+    # ``maskrcnn`` (``segmenter_conf={"weights": ...}``; needs torchvision). Without them, stand-ins chosen
+    # by measurement (BENCHMARKS.md): ALIKED + LightGlue for the matcher (a learned detector-descriptor and
+    # SuperGlue's successor, the most precise backend under known warps, .990; on ObChange LivingArea with
+    # this preset F1 .037 and 1.3 false regions per frame, against .000 and 6.3 with XFeat + LighterGlue),
+    # and *no* segmenter (DBSCAN clusters only): superpixels in place of instances made the instance rule
+    # fire tens of times per frame (ObChange, XFeat: 52.4 false regions per frame, F1 .049, against 6.3 and
+    # .000 with clusters only). ``Pipeline.components`` names what ran.
     "paper": {
         "method": "paper",
+        "backend": "aliked-lightglue",
         "overlap": "bbox",
-        "segmenter": "regions",
+        "segmenter": None,
         "margin": 1,
         "min_pts": 5,
         "eps": None,
@@ -326,7 +333,28 @@ class Pipeline:
             from detector.segment import get_segmenter
 
             self.segmenter = get_segmenter(self.conf["segmenter"], self.conf["segmenter_conf"])
-        log.info("pipeline preset %r, backend %s, conf %s", preset, self.backend.name, self.conf)
+        log.info("pipeline preset %r (%s), conf %s", preset, self.components, self.conf)
+
+    @property
+    def components(self) -> str:
+        """What this pipeline runs, in words; for ``paper``, which of the paper's components are stand-ins.
+
+        Named in every output of ``fleetwatch eval`` / ``detect``, so a "paper" figure never hides that it
+        ran without the paper's SuperPoint + SuperGlue or Mask R-CNN."""
+        c, be, seg = self.conf, self.backend.name, self.conf["segmenter"]
+        if self.preset != "paper":
+            return (f"{be} keypoints; {c['overlap']} overlap; segmenter {seg or 'none'}; photometric check "
+                    f"{'on' if c['photometric']['enabled'] else 'off'}")
+        matcher = ("SuperPoint + SuperGlue (the paper's)" if be == "superpoint-superglue" else
+                   f"{be} standing in for SuperPoint + SuperGlue (no SuperPoint/SuperGlue weights named)")
+        if seg == "maskrcnn":
+            segs = "Mask R-CNN instances with the paper's rule (the paper's)"
+        elif seg is None:
+            segs = "no segmenter, DBSCAN clusters only, standing in for Mask R-CNN (no Mask R-CNN weights named)"
+        else:
+            segs = f"{seg} segments standing in for Mask R-CNN instances"
+        eps = f"eps {float(c['eps']):.2f} px" if c["eps"] is not None else "eps from the reference frame's knee"
+        return f"{matcher}; {segs}; {c['overlap']} overlap; DBSCAN minPts {c['min_pts']}, {eps}"
 
     @property
     def delta(self) -> float:
@@ -505,9 +533,11 @@ class Pipeline:
             regions += self._change_regions(small, change_full, left, qf.keypoints[q_matched], r_unm_pts,
                                             ov.mask, regions, eps_cap, query, ref, ov.homography)
         else:
-            regions += self._cluster_regions(left, qf.keypoints[q_matched], "added", eps_cap, trace, (qw, qh))
+            regions += self._cluster_regions(left, qf.keypoints[q_matched], "added", eps_cap, trace, (qw, qh),
+                                             rf.keypoints)
             if c["missing"] and len(r_unm_pts):
-                regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh))
+                regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh),
+                                                 rf.keypoints)
         timings["regions"] = (time.perf_counter() - t) * 1e3
         return Report(status="ok", regions=regions, **fields)
 
@@ -623,14 +653,21 @@ class Pipeline:
                 yield m, inst.label, inst.score, inside
 
     def _cluster_regions(self, pts: np.ndarray, matched_pts: np.ndarray | None, kind: RegionKind,
-                         eps_cap: float | None, trace: Trace, size: tuple[int, int]) -> list[Region]:
-        """The paper's DBSCAN on leftover unmatched points; each cluster's box is its points' min/max."""
-        from detector.calibrate import dbscan_eps
+                         eps_cap: float | None, trace: Trace, size: tuple[int, int],
+                         ref_kp: np.ndarray) -> list[Region]:
+        """The paper's DBSCAN on leftover unmatched points; each cluster's box is its points' min/max.
+
+        eps: the camera's calibrated one (``conf["eps"]``), else the k-distance knee of the reference
+        frame's keypoints (``EPS_FALLBACK_PX`` when it has none)."""
+        from detector.calibrate import EPS_FALLBACK_PX, dbscan_eps
 
         c = self.conf
         if len(pts) < c["min_pts"]:
             return []
-        eps = float(c["eps"]) if c["eps"] is not None else dbscan_eps(pts, k=c["min_pts"])
+        if c["eps"] is not None:
+            eps = float(c["eps"])
+        else:
+            eps = trace.eps if trace.eps is not None else dbscan_eps(ref_kp, k=c["min_pts"], fallback=EPS_FALLBACK_PX)
         if eps_cap is not None:
             eps = min(eps, eps_cap)
         trace.eps = eps

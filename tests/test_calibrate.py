@@ -13,11 +13,14 @@ from detector.calibrate import (
     DELTAS,
     CalibrationError,
     calibrate,
+    curve_shape,
     dbscan_eps,
     find_knee,
     load_calibration,
     plot_calibration,
     save_calibration,
+    search_start,
+    synthetic_shift,
 )
 from detector.features import get_backend
 from detector.synth import shifted_sequence
@@ -38,19 +41,57 @@ def test_sweep_is_the_papers():
     np.testing.assert_allclose(np.diff(DELTAS), 0.1)
 
 
+# The paper's calibration figure: mean cv/mp per Δ = 0.0 … 0.9 and the Δ* the paper reports.
+PAPER_CURVES = {
+    "L515": ([0.0032752, 0.0032503, 0.0032552, 0.0032647, 0.0033126, 0.0033897, 0.0035278, 0.0037416,
+              0.0039905, 0.0046723], 0.6),
+    "RGB camera 1": ([0.0035139, 0.0035436, 0.0035541, 0.0035529, 0.0037000, 0.0038702, 0.0044817,
+                      0.0048061, 0.0054194, 0.0062179], 0.5),
+    "RGB camera 2": ([0.0037516, 0.0038290, 0.0038319, 0.0037313, 0.0038372, 0.0039635, 0.0045655,
+                      0.0051103, 0.0063846, 0.0084903], 0.5),
+}
+
+
+@pytest.mark.parametrize("name", list(PAPER_CURVES))
+def test_knee_of_the_papers_published_curves(name):
+    curve, paper_delta = PAPER_CURVES[name]
+    assert curve_shape(curve) == ""
+    assert find_knee(DELTAS, curve) == pytest.approx(paper_delta)
+
+
 def test_knee_of_a_constructed_curve():
-    """Flat until Δ = 0.5, then a steep rise: the knee is 0.5. Flat or falling curves have none."""
+    """Flat until Δ = 0.5, then a steep rise: the knee is 0.5. Flat, noisy or falling curves have none."""
     x = DELTAS
     bend = np.where(x <= 0.5, 1 + 0.05 * x, 1.025 + 4 * (x - 0.5))
     assert find_knee(x, bend) == pytest.approx(0.5)
-    # the same bend after an initial dip (wrong matches removed first) and with a degenerate tail
+    with_gap = bend.copy()
+    with_gap[-1] = np.nan  # no pair kept 3 matches at Δ = 0.9
+    assert find_knee(x, with_gap) == pytest.approx(0.5)
+    # a steep falling start (SIFT at Δ = 0 keeps every wrong match) is skipped; the paper's small dips are not
     dipped = bend.copy()
-    dipped[0] = 3.0
-    dipped[-1] = np.nan
-    assert find_knee(x, dipped) == pytest.approx(0.5)
+    dipped[:2] = (3.0, 1.6)
+    assert search_start(dipped) == 2 and find_knee(x, dipped) == pytest.approx(0.5)
+    assert search_start(PAPER_CURVES["RGB camera 2"][0]) == 0
     assert find_knee(x, np.ones(10)) is None
     assert find_knee(x, 1 - x) is None
+    assert "does not rise" in curve_shape(1 - x)
     assert find_knee(x[:2], bend[:2]) is None
+    with pytest.raises(CalibrationError, match="10 Δ values but 9"):
+        find_knee(x, bend[:9])
+
+
+def test_flat_tolerance_means_something():
+    """Relative noise of 1e-7 (or 0.3 %) on a constant curve is flat, not a knee at an arbitrary Δ."""
+    rng = np.random.default_rng(3)
+    for rel in (1e-7, 3e-3):
+        noisy = 0.004 * (1 + rel * rng.standard_normal(10))
+        assert "flat" in curve_shape(noisy)
+        assert find_knee(DELTAS, noisy) is None
+    # a bend smaller than the pairs' own scatter is noise: 4 pairs, each ±30 % around a 3 % bend
+    bend = np.where(DELTAS <= 0.5, 1.0, 1.0 + 0.1 * (DELTAS - 0.5))
+    rows = bend * (1 + 0.3 * rng.standard_normal((4, 10)))
+    assert "noise" in curve_shape(bend, rows)
+    assert curve_shape(bend, bend * (1 + 1e-4 * rng.standard_normal((4, 10)))) == ""
 
 
 def test_calibration_is_deterministic_and_lands_on_the_bend(sift, frames):
@@ -65,6 +106,8 @@ def test_calibration_is_deterministic_and_lands_on_the_bend(sift, frames):
     k = a.deltas.index(a.delta)
     lo = int(np.nanargmin(y))
     assert lo < k < 9
+    # SIFT at Δ = 0 keeps every wrong match: the steep falling start is skipped and recorded
+    assert a.knee_from == a.deltas[lo] > 0
     # where it bends: the curve rises much faster after Δ* than between its minimum and Δ*
     slope_before = (y[k] - y[lo]) / (k - lo)
     slope_after = np.nanmax(np.diff(y[k:]))
@@ -100,8 +143,8 @@ def test_flat_curve_falls_back(sift, monkeypatch, frames):
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         cal = calibrate(sift, [(frames[0], frames[1])] * 3, camera="c")
-    assert "no knee" in cal.fallback and cal.delta == sift.default_delta
-    assert any("no knee" in str(x.message) for x in w)
+    assert "flat" in cal.fallback and cal.delta == sift.default_delta
+    assert any("flat" in str(x.message) for x in w)
 
 
 def test_save_load_and_bad_files(sift, frames, tmp_path):
@@ -145,8 +188,11 @@ def test_cli_calibrate(tmp_path, frames, capsys):
     out, plot = tmp_path / "cal.json", tmp_path / "cal.png"
     args = ["calibrate", str(d), "--camera", "front", "--backend", "sift", "--out", str(out), "--plot", str(plot)]
     assert main(args) == 0
-    assert "Δ* =" in capsys.readouterr().out
-    assert load_calibration(out).camera == "front" and plot.exists()
+    printed = capsys.readouterr().out
+    assert "Δ* =" in printed and "DBSCAN eps = " in printed
+    assert "pairs (consecutive files of the folder 'frames'): 000.png → 001.png, 001.png → 002.png" in printed
+    cal = load_calibration(out)
+    assert cal.camera == "front" and plot.exists() and cal.eps is not None and len(cal.pairs) == 2
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("frames/000.png frames/001.png\nframes/001.png\n")
     assert main(args[:1] + [str(pairs)] + args[2:]) == 2
@@ -156,3 +202,106 @@ def test_cli_calibrate(tmp_path, frames, capsys):
     (d / "001.png").write_bytes(b"not a png")
     assert main(args) == 2
     assert "001.png: not a readable image" in capsys.readouterr().err
+
+
+def test_calibrated_eps_gives_no_cluster_on_a_change_free_sim_pair():
+    """eps once per camera (mean of the clean frames' k-distance knees), stored with Δ: a change-free
+    simulated pair (a query run at the reference's poses, nothing changed) then has no DBSCAN cluster,
+    where the per-frame knee of the query's own unmatched points finds some on the same pair."""
+    from agents.sim import make_site
+    from detector.pipeline import Pipeline, _dbscan
+    from fleet.geometry import CameraModel
+
+    cam = CameraModel(width=320, height=240, fx=250.0, fy=250.0, cx=160.0, cy=120.0)
+    site = make_site("office", 1)
+    ref = site.run("reference", n_frames=12, camera=cam)
+    query = site.run("query", seed=3, n_frames=12, camera=cam, changes="none", nuisances="none")
+    frames = [ref.frame(i).image for i in range(12)]
+    pipe = Pipeline("paper", backend="orb", conf={"segmenter": None})
+    cal = calibrate(pipe.backend, list(zip(frames[:-1], frames[1:], strict=True)), camera="front")
+    assert cal.eps is not None and cal.eps_fallback == "" and len(cal.eps_per_image) >= 6
+    assert cal.eps == pytest.approx(np.mean(cal.eps_per_image), rel=1e-3)
+    pipe.conf["eps"] = cal.eps
+    report, trace = pipe.compare_traced(frames[0], query.frame(0).image, delta=cal.delta)
+    assert report.status == "ok" and report.n_matches > 20
+    assert [r for r in report.regions if r.source == "cluster"] == []
+    unmatched = trace.query_kp[~trace.query_matched]
+    per_frame = dbscan_eps(unmatched, k=5)
+    assert len(set(_dbscan(unmatched, per_frame, 5)) - {-1}) >= 1
+
+
+def test_calibration_file_version_2_and_old_files(sift, frames, tmp_path):
+    cal = calibrate(sift, list(zip(frames[:-1], frames[1:], strict=True)), camera="front",
+                    pair_names=["a → b"] * 4, pair_rule="consecutive frames")
+    assert cal.version == 2 and cal.eps is not None and cal.pairs == ["a → b"] * 4
+    path = tmp_path / "v1.json"
+    old = json.loads(msgspec_json(cal))
+    for k in ("knee_from", "pair_rule", "pairs", "eps", "eps_per_image", "eps_min_pts", "eps_fallback"):
+        old.pop(k)
+    old["version"] = 1
+    path.write_text(json.dumps(old))
+    v1 = load_calibration(path)
+    assert v1.version == 1 and v1.delta == cal.delta and v1.eps is None and v1.pairs == []
+    old["version"] = 7
+    path.write_text(json.dumps(old))
+    with pytest.raises(CalibrationError, match="version 7 is not one this fleetwatch reads"):
+        load_calibration(path)
+
+
+def msgspec_json(obj) -> str:
+    import msgspec
+
+    return msgspec.json.encode(obj).decode()
+
+
+def test_pairs_are_chosen_by_pose_else_consecutive():
+    """Sideways translation or pure yaw by pose first; a run that only drives forward gets frames i, i+1."""
+    from scipy.spatial.transform import Rotation
+
+    from detector.calibrate import choose_pairs, pair_motion
+    from fleet.geometry import OPTICAL_FROM_BASE_FORWARD, Pose
+
+    cam = OPTICAL_FROM_BASE_FORWARD  # optical frame of a camera looking along the base's x axis
+
+    def pose(x: float, y: float, yaw_deg: float = 0.0) -> Pose:
+        return Pose.from_rt(Rotation.from_euler("z", yaw_deg, degrees=True) * cam, (x, y, 1.0))
+
+    forward = [pose(0.1 * i, 0.0) for i in range(8)]
+    pairs, rule = choose_pairs(forward, 4)
+    assert rule.startswith("pairs of frames i, i+1") and "0 pose-chosen" in rule
+    assert len(pairs) == 4 and all(j == i + 1 for i, j in pairs)
+    sideways = [pose(0.0, -0.1 * i) for i in range(8)]  # moving along the camera's x (right) axis
+    assert pair_motion(0, 1, sideways[0], sideways[1]).kind == "sideways"
+    pairs, rule = choose_pairs(sideways, 4)
+    assert "chosen by pose (sideways" in rule and len(pairs) == 4
+    turning = [pose(0.0, 0.0, 5.0 * i) for i in range(8)]  # turning in place
+    m = pair_motion(0, 1, turning[0], turning[1])
+    assert m.kind == "yaw" and m.rot_deg == pytest.approx(5.0)
+    assert pair_motion(0, 6, turning[0], turning[6]).kind == ""  # 30°: too far for a shifted pair
+    assert "yaw" in choose_pairs(turning, 4)[1]
+    pairs, _ = choose_pairs(forward, 0, usable=[i != 3 for i in range(8)])
+    assert (2, 3) not in pairs and (3, 4) not in pairs and len(pairs) == 5
+    assert "no pose" in choose_pairs([None] * 4, 3)[1]
+
+
+def test_synthetic_shift_is_exact():
+    img = np.arange(48 * 64, dtype=np.uint8).reshape(48, 64)
+    a, b = synthetic_shift(img, 8)
+    assert a.shape == b.shape == (48, 56) and np.array_equal(a[:, 8:], b[:, :-8])
+    with pytest.raises(CalibrationError, match="shift 40 px"):
+        synthetic_shift(img, 40)
+
+
+def test_cli_calibrate_a_clean_run_chooses_pairs_by_pose(tmp_path, capsys):
+    """A run in the dataset format: pairs by the documented rule (here the camera slides sideways)."""
+    from fleetwatch.cli import main
+    from test_dataset import make_runs_dataset
+
+    root = make_runs_dataset(tmp_path / "ds")
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", str(root / "reference"), "--camera", "front", "--backend", "orb",
+                 "--out", str(out), "--max-pairs", "4"]) == 0
+    printed = capsys.readouterr().out
+    assert "pairs (pairs chosen by pose (sideways" in printed
+    cal = load_calibration(out)
+    assert len(cal.pairs) == 4 and "sideways" in cal.pair_rule
