@@ -85,6 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--presets", default=",".join(PRESETS), help="comma-separated presets")
     ap.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads")
     ap.add_argument("--panels", type=int, default=8, help="worst-frame panels per eval")
+    ap.add_argument("--conf", default=None, metavar="JSON",
+                    help="pipeline settings merged over each preset's (an ablation), e.g. "
+                         "'{\"regions\": {\"votes\": 2}}'")
+    ap.add_argument("--eval-conf", default=None, metavar="JSON",
+                    help="fleetwatch eval settings, e.g. '{\"confirm\": false}'")
     args = ap.parse_args(argv)
     import cv2
     import torch
@@ -97,14 +102,18 @@ def main(argv: list[str] | None = None) -> int:
         datasets.append(tum_pairs(args.tum, args.out / "tum-pairs", args.tum_k))
     if not datasets:
         ap.error("give at least one dataset or --tum")
+    pipe_conf = json.loads(args.conf) if args.conf else None
     rows = []
     for preset in [p for p in args.presets.split(",") if p]:
-        conf = {"preset": preset, "progress": False, "delta_subset": 0, "panels": args.panels}
-        pipeline = make_pipeline({"preset": preset, "pipeline": None, "backend": None})
+        conf = {"preset": preset, "progress": False, "delta_subset": 0, "panels": args.panels,
+                **(json.loads(args.eval_conf) if args.eval_conf else {})}
+        pipeline = make_pipeline({"preset": preset, "pipeline": pipe_conf, "backend": None})
         for ds in datasets:
             t = time.perf_counter()
             r = evaluate(ds, args.out / f"{ds.name}-{preset}", conf, pipeline=pipeline)
-            rows.append(row(r["name"], preset, r, time.perf_counter() - t))
+            label = preset + (f" {args.conf}" if args.conf else "")
+            label += f" eval {args.eval_conf}" if args.eval_conf else ""
+            rows.append(row(r["name"], label, r, time.perf_counter() - t))
             print(f"{r['name']} {preset}: F1 {rows[-1]['F1']:.3f}, regions/frame {rows[-1]['per_frame']:.2f}",
                   file=sys.stderr, flush=True)
     command = "python benchmarks/real_benchmark.py " + shlex.join(argv if argv is not None else sys.argv[1:])

@@ -24,7 +24,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demo-kind", choices=["added", "removed", "none"], default="added",
                         help="change in the demo pair (default added)")
     parser.add_argument("--backend", help="keypoint backend (default: the preset's, xfeat-lighterglue)")
-    parser.add_argument("--preset", default="default", help="pipeline preset: default | paper")
+    parser.add_argument("--preset", default="default", help="pipeline preset: default | homography | paper")
     parser.add_argument("--calibration", metavar="FILE", help="calibration JSON from `fleetwatch calibrate` (sets Δ)")
     parser.add_argument("--delta", type=float, help="match threshold Δ (overrides the calibration)")
     parser.add_argument("--weights", metavar="DIR",

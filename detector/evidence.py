@@ -10,10 +10,9 @@ not light up along its edges.
 The learned cue (1 − the best cosine between the query cell's dense descriptor and the reference
 hypotheses, ``Registration.cell_evidence``) is computed during registration; the keypoint cue (the paper's
 matched / unmatched points, with "matched" meaning a static match at any depth) in ``keypoint_status``.
-Measured side by side (cell-level AUC object vs background on the real dev set + TUM pairs): photometric
-NCC + colour 0.911 (±3 px search), NCC alone 0.869, dense XFeat descriptors 0.945: the descriptor is the
-better per-cell cue, the photometric one localises better (half-resolution instead of 1/8), so regions are
-proposed on the photometric map and verified with both (``detector.regions``).
+The descriptor is the more lighting-robust cue per cell, the photometric one localises better (half
+resolution instead of 1/8), so regions are proposed on the photometric map and verified with both
+(``detector.regions``).
 """
 
 from __future__ import annotations

@@ -342,6 +342,10 @@ class Pipeline:
         Named in every output of ``fleetwatch eval`` / ``detect``, so a "paper" figure never hides that it
         ran without the paper's SuperPoint + SuperGlue or Mask R-CNN."""
         c, be, seg = self.conf, self.backend.name, self.conf["segmenter"]
+        if c["method"] == "parallax":
+            return (f"{be} keypoints; parallax-tolerant registration (H + per-cell match hypotheses, k "
+                    f"{c['registration']['k']}); photometric + descriptor + keypoint evidence; verified watershed "
+                    f"regions; the homography method where ≥ {c['planar_share']:.0%} of static matches follow H")
         if self.preset != "paper":
             return (f"{be} keypoints; {c['overlap']} overlap; segmenter {seg or 'none'}; photometric check "
                     f"{'on' if c['photometric']['enabled'] else 'off'}")
@@ -761,7 +765,15 @@ class Pipeline:
                         matched: np.ndarray, r_unm: np.ndarray, overlap: np.ndarray, taken: list[Region],
                         eps_cap: float | None, query: np.ndarray, ref: np.ndarray, hmat: np.ndarray
                         ) -> list[Region]:
-        """Connected components of the change map, supported by unmatched keypoints; added or missing."""
+        """The homography method's regions (the first default): connected components of the change map.
+
+        The change map is the query against the reference warped by one homography; a component needs
+        ``min_points`` unmatched keypoints (so regions are object-sized), must stay changed when the
+        reference may shift ±``verify_search`` px (parallax, repeated texture), is split into DBSCAN
+        clusters of its points when larger than ``max_region_frac`` of the overlap, is ``missing`` when its
+        reference side stands out from its surroundings (colour histograms) and the query side does not,
+        and may hold a second, nested object (``_nested``). Full-height slivers (``max_sliver``) are
+        dropped. What was measured for each rule is in BENCHMARKS.md ("The homography method")."""
         c = self.conf
         p = c["photometric"]
         ch = small["change"]

@@ -2,15 +2,14 @@
 
 Why not threshold-and-connect: on real revisits the change map of several objects side by side and of
 the background between them joins into frame-sized components, and cutting them by area loses the objects
-(real dev set: only 31–40 % of the objects had a thresholded component at IoU ≥ 0.3, though 97 % were
-touched by one). So:
+(on the real dev set most objects were touched by a thresholded component, few at IoU ≥ 0.3). So:
 
 1. **Proposals** (``propose``): the watershed basins of the smoothed change map above ``low``, grown
    from its h-maxima (peaks at least ``prominence`` above their surroundings). Each basin is one peak's
-   region, so neighbouring objects part at the saddle between them (70–85 % of the dev set's objects had
-   a basin at IoU ≥ 0.3, at 20–40 proposals per frame). Proposing the connected components as well
-   (holes filled, for large flat objects) was measured and dropped: dev F1 0.384 → 0.380, false alarms
-   per change-free frame 0 → 0.14, and boxes spilling over depth edges next to the object.
+   region, so neighbouring objects part at the saddle between them (some 20–40 proposals per frame).
+   Proposing the connected components as well (holes filled, for large flat objects) was tried and
+   dropped: no gain on the dev set, false alarms on its change-free frames, and boxes spilling over the
+   depth edges next to an object (``tests/test_parallax.py``).
 2. **Verification** (``verify``): a proposal is a change only when
    - the paper's rule holds at region level on the side that holds the foreign thing: its unmatched
      keypoints number at least ``min_unmatched`` and outnumber its matched ones by ``margin`` ("matched" =
@@ -26,12 +25,13 @@ touched by one). So:
      ``missing``;
    - where the backend has a dense descriptor map, its evidence peaks at ≥ ``min_descriptor`` in the box;
    the keypoint rule always, and ``votes`` of the other (soft) cues must hold.
-   On the real dev set + TUM pairs each cue alone separates true from false proposals with AUC 0.65–0.90
-   (unmatched share 0.89, keypoint count 0.90, mean change 0.80, descriptor 0.76, NCC 0.65); requiring
-   all of them is what brings the false regions down. The thresholds are absolute and were chosen on real
-   imagery: on the simulator the same cues sit elsewhere (median descriptor evidence of true proposals
-   0.37 in the office site, 0.79 in the warehouse), which is why the default preset scores lower there
-   (BENCHMARKS.md).
+   Each cue alone separates true from false proposals only partly (the keypoint rule best); requiring all
+   of them is what brings the false regions down (``votes`` 3 against 2 in BENCHMARKS.md). The
+   thresholds are absolute and were chosen on real imagery; on the simulator and on generated pairs the
+   same cues sit elsewhere (the descriptor evidence of true proposals is much lower in the simulated
+   office than in the warehouse), which is why planar scenes take the homography method
+   (``planar_share``) and why the default scores lower on the simulator (BENCHMARKS.md). Calibrating
+   these thresholds per camera from the clean run's own change-free pairs, as Δ is, is the next step.
 3. **One region per object** (``suppress``): a proposal overlapping a more changed one by more than
    ``nms_overlap`` of the smaller box goes.
 """

@@ -20,13 +20,12 @@ How (``register``):
    on it; a **new object cannot be explained away**: it has no matches of its own, every hypothesis its
    cells get comes from the background around it, and the background is not what the query shows there.
 
-Measured (BENCHMARKS.md, "Detection on real imagery"): cell-level separability of object vs background
-descriptor evidence on the real dev set + TUM pairs, AUC 0.914 with H alone (±1 cell search) → 0.945 with
-the match hypotheses (background cells above the 3 %-FPR threshold on the TUM parallax pairs: 3.0 % →
-1.8 %). Tried and not kept: hypotheses along each cell's epipolar line (±48 px): TUM false regions 0.93 →
-0.16 per pair but half the real objects explained away (dev recall 0.25 → 0.13); dense optical flow
-(OpenCV DIS, forward–backward checked) as a residual alignment: unconstrained displacements on low-texture
-floors and walls, no gain (dev F1 0.333 → 0.314).
+Measured side by side in BENCHMARKS.md ("Detection on real imagery", ``benchmarks/real_benchmark.py``
+with ``--conf``): the correction off (``k = 0``: H alone) against on. Tried during development and not
+kept: hypotheses along each cell's epipolar line (fewer false regions on the TUM parallax pairs, but new
+objects explained away: half the dev set's recall lost), and dense optical flow (OpenCV DIS, forward–
+backward checked) as a residual alignment (unconstrained displacements on low-texture floors and walls,
+no gain).
 """
 
 from __future__ import annotations
