@@ -294,8 +294,9 @@ def test_synthetic_shift_is_exact():
 
 def test_cli_calibrate_a_clean_run_chooses_pairs_by_pose(tmp_path, capsys):
     """A run in the dataset format: pairs by the documented rule (here the camera slides sideways)."""
-    from fleetwatch.cli import main
     from test_dataset import make_runs_dataset
+
+    from fleetwatch.cli import main
 
     root = make_runs_dataset(tmp_path / "ds")
     out = tmp_path / "cal.json"
