@@ -58,7 +58,7 @@ def main() -> None:
             rep, tr = pipe.compare_traced(rf[i], qf[i], delta=cal.delta)
             if rep.status != "ok":
                 continue
-            ours.append(sum(r.kind == "cluster" for r in rep.regions))
+            ours.append(sum(r.source == "cluster" for r in rep.regions))
             # the old rule: the knee of this frame's own unmatched points in the overlap
             unm = tr.query_kp[~tr.query_matched]
             if tr.overlap_mask is not None:

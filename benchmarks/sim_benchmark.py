@@ -63,7 +63,8 @@ def methods(backends: list[str] | None) -> list[tuple[str, str, str | None]]:
     from detector.features import BACKENDS
     from detector.pipeline import DEFAULT_CONF
 
-    out: list[tuple[str, str, str | None]] = [("paper", "paper", None), ("default", "default", None)]
+    out: list[tuple[str, str, str | None]] = [("paper", "paper", None), ("default", "default", None),
+                                              ("homography", "homography", None)]  # the first default
     # the paper preset with superpixels standing in for Mask R-CNN (the stand-in it had before): only by --only
     extra = [("paper + regions", "paper+regions", None)]
     for b in backends if backends is not None else list(BACKENDS):

@@ -24,7 +24,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--demo-kind", choices=["added", "removed", "none"], default="added",
                         help="change in the demo pair (default added)")
     parser.add_argument("--backend", help="keypoint backend (default: the preset's, xfeat-lighterglue)")
-    parser.add_argument("--preset", default="default", help="pipeline preset: default | paper")
+    parser.add_argument("--preset", default="default", help="pipeline preset: default | homography | paper")
     parser.add_argument("--calibration", metavar="FILE", help="calibration JSON from `fleetwatch calibrate` (sets Δ)")
     parser.add_argument("--delta", type=float, help="match threshold Δ (overrides the calibration)")
     parser.add_argument("--weights", metavar="DIR",
@@ -118,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(report.regions)} region(s); {report.n_matches} matches, {report.n_inliers} inliers, "
               f"Δ={report.delta:g}, backend {report.backend}, compare {report.timings_ms.get('compare', 0):.0f} ms")
         for r in report.regions:
-            print(f"  {r.kind:8s} bbox={r.bbox} score={r.score:.2f}" + (f" label={r.label}" if r.label else ""))
+            print(f"  {r.kind:8s} bbox={r.bbox} score={r.score:.2f} source={r.source}"
+                  + (f" label={r.label}" if r.label else ""))
     else:
         print(f"cannot compare: {report.reason}")
     if args.out:

@@ -1,55 +1,30 @@
-"""Compare a query frame with its reference: matches → overlap → segments → anomalous regions.
+"""Compare a query frame with its reference: the recipe of steps, one module per stage.
 
-The paper's method (preset ``paper``): match keypoints with threshold Δ; the overlap is the box of the
-matched query points; segment the query; an instance is anomalous when its unmatched keypoints outnumber
-its matched ones by ``margin`` (``segment`` regions, their points removed); the leftover unmatched query
-points in the overlap are clustered with DBSCAN (minPts 5; eps calibrated once per camera, the mean of the
-clean frames' k-distance knees, ``detector.calibrate.calibrate_eps``, given as ``eps``) → ``cluster`` regions.
-Without a calibrated eps, the knee of the *reference* frame's keypoints stands in (a clean frame, the same
-estimator; never the query's unmatched points, whose knee lies among the noise points themselves).
+Three methods (``conf["method"]``, chosen by the presets):
 
-Our default (preset ``default``) keeps that skeleton and fixes what failed on real robot data (NOTES.md):
-- geometric overlap: a MAGSAC homography fitted to the matches above Δ; then every mutual candidate (any
-  Δ) that lands where H says counts as matched ("guided"), so a strict self-calibrated Δ does not turn
-  true matches into unmatched evidence, and wrong matches count as unmatched;
-- a dense, lighting-normalised photometric comparison of the query with the reference warped by H:
-  texture (zero-mean NCC with a noise floor: gain and offset cancel) and colour (chromaticity after a
-  per-channel gain/offset fit: exposure, white balance and shadows cancel), minimised over ±1 px shifts;
-- candidate regions are the connected components of that change map holding ≥ ``min_points``
-  unmatched keypoints, so every region is object-sized by construction (no eps chaining along texture);
-  each must stay changed when the reference may shift ±3 px per pixel (parallax of furniture one
-  homography cannot register, repetitive texture); components larger than ``max_region_frac`` of the
-  overlap (a failed registration, not an object) are split into the DBSCAN clusters of their points;
-- the symmetric pass for removed objects: unmatched *reference* points mapped through H count as
-  support too, and a changed component whose reference side stands out from its surroundings (colour
-  histograms) while the query side does not is ``missing``;
-- the nested pass: one changed component often holds two objects — a new one standing where a removed
-  one was (replaced, moved onto), or a removed one behind an added one. After the component's own kind
-  is decided, the *other* side's image (reference for an added region, query for a missing one) is
-  searched for pixels whose colour is ≥ ``nested_ratio`` × likelier inside the component than in the
-  ring around it (the background, the same in both images); each such blob with ≥ ``nested_min_points``
-  unmatched keypoints of that side, a box ≥ ``nested_min_frac`` of the component's and not a duplicate
-  (IoU ≤ ``nested_iou``) is a region of its own; a removed blob must also lie ≥ ``nested_outside``
-  outside the new object's own foreign pixels (background the new object merely hides lies inside
-  it). The ring is wide (``nested_ring``, 50 full-res px) so that hidden or revealed background is
-  rarely "foreign" (the 7 px ring of ``_added_or_missing``: 7 instead of 4 false positives on 24
-  single-object generated pairs). Splitting the component's *own* side as well (``nested_same``)
-  fragmented single multi-coloured objects into false positives (sim office dev set, SIFT: F1 .597 →
-  .55), so it is off. Measured with this and the sliver rule below (xfeat-lighterglue, 30 frames
-  each, dev sets that are not the benchmark: ``fleetwatch sim export --site S --seed N --queries 1
-  --frames 60|40 --nuisances mild``): F1 warehouse seed 12 .472 → .595, office seed 11 .667 → .697,
-  plant seed 13 .765 → .800 (recall .342/.543/.645 → .495/.674/.744), no false alarm on change-free
-  frames; generated "replaced" pairs (``detector.synth``, SIFT, 12 pairs) one-to-one hits 12 → 19 of
-  24, at 3 false positives on 24 single added/removed pairs (none before). Sim benchmark (office seed
-  1, 2 queries, 40 frames): F1 .562 → .584 with xfeat-lighterglue (P .829 → .702, R .425 → .500),
-  .571 → .600 with SIFT (P .872 → .780, R .425 → .487). The price is precision: some blobs duplicate
-  an object that is already paired, or are background a removed object revealed;
-- a changed component spanning ≥ 90 % of the frame's height and ≥ ``max_sliver`` × taller than wide is
-  dropped: a wall corner or door frame seen with parallax (dev sets: 3 fewer false positives, 1 fewer
-  hit; no change on the benchmark);
-- no segmenter by default: on generated pairs the class-agnostic segments fragment objects and every
-  fragment passing the rule became a false positive (see ``detector.segment``); a segmenter can be
-  set, and its instances must then pass the same photometric check.
+- ``parallax`` (preset ``default``), built for real revisits (furniture at several depths, real lighting):
+  1. match keypoints (``detector.features`` backends), Δ self-calibrated (``detector.calibrate``) decides
+     which matches are reliable enough to fit the geometry;
+  2. **register** (``detector.registration``): MAGSAC homography, the static matches at any depth (epipolar
+     or homography consistent: the paper's "matched" points), and a per-cell parallax correction chosen among
+     the nearby matches' residuals by the backend's dense descriptors;
+  3. **change evidence** (``detector.evidence``): the lighting-robust photometric change map of the query
+     against the reference resampled by that registration; the dense-descriptor evidence of each cell;
+  4. **regions** (``detector.regions``): watershed proposals on the change map, each verified by the
+     paper's unmatched-vs-matched keypoint rule, the mean change, a two-way "is it anywhere nearby in
+     the other image" NCC test (which also decides added vs missing) and the descriptor evidence; one
+     region per object.
+  Δ still decides what "matched" means for fitting the geometry; the region rule counts static matches
+  of any confidence (a strict Δ would otherwise turn true matches into unmatched evidence).
+- ``homography`` (preset ``homography``): the first default, kept to measure against — one homography,
+  guided matches, a thresholded photometric change map split into components, a symmetric pass for
+  removed objects and a nested-object pass (``_change_regions`` and the helpers after it).
+- ``paper`` (preset ``paper``): the paper's method — bbox overlap, the instance rule on segments, DBSCAN of
+  the leftover unmatched points; no geometric or photometric check.
+
+What was measured for each choice, and the history of the numbers, is in BENCHMARKS.md (scripts:
+``benchmarks/real_benchmark.py`` for real revisits and change-free real pairs with parallax,
+``benchmarks/sim_benchmark.py`` for the simulator).
 
 Resolution: a reference of another size (another camera) is rescaled to the query's size before
 extraction (its cached features are rescaled likewise), and a log line says so. Aspect ratios that
@@ -70,9 +45,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from detector.evidence import change_map, colour_corrected
 from detector.features import Backend, FeatureError, Features, Matches, get_backend
-from detector.report import Region, Report, cannot_compare
+from detector.regions import DEFAULT_CONF as REGIONS_CONF
 from fleet.conf import ConfigError, merge_conf
+from fleet.geometry import box_iou
+from fleet.report import Region, RegionKind, Report, cannot_compare
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +58,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "backend": "xfeat-lighterglue",  # keypoint backend name (detector.features.BACKENDS)
     "backend_conf": None,  # backend settings (None = the backend's defaults)
     "delta": None,  # match threshold Δ; None = the backend's default (a calibration file sets it)
+    "method": "parallax",  # parallax (registration + verified regions) | homography (the first default) | paper
     "overlap": "geometric",  # bbox (paper) | geometric (RANSAC model; inliers replace the matches)
     "model": "homography",  # geometric overlap's model: homography | fundamental
     "ransac_px": 3.0,  # RANSAC (MAGSAC) inlier threshold, px
@@ -96,6 +75,13 @@ DEFAULT_CONF: dict[str, Any] = {
     "min_inliers": 10,  # geometric overlap: fewer inliers → cannot_compare
     "min_overlap": 0.05,  # overlap below this share of the query → cannot_compare
     "max_region_frac": 0.35,  # a region larger than this share of the overlap is split or dropped
+    # parallax method (registration.py): the k nearest static matches' residuals (within radius px) as each
+    # cell's counterpart hypotheses; the chosen offsets median-filtered over smooth × smooth cells (1, 3 or 5)
+    "registration": {"k": 8, "radius": 96.0, "smooth": 5},
+    # parallax method: when at least this share of the static matches follows the homography, the scene is
+    # planar for the comparison and the homography method runs instead (1.01 = never)
+    "planar_share": 0.85,
+    "regions": dict(REGIONS_CONF),  # parallax method: proposals and their verification (regions.py)
     "photometric": {
         "enabled": True,  # dense comparison with the warped reference (needs a homography)
         "scale": 0.5,  # working scale of the change map (0.5: 320×240 for a 640×480 frame)
@@ -135,6 +121,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 0.66 simulated, 19.4 vs 1.3 ObChange), though they also find more (F1 .157 vs .045, .135 vs .037);
     # ``segmenter="regions"`` runs them. ``Pipeline.components`` names what ran.
     "paper": {
+        "method": "paper",
         "backend": "aliked-lightglue",
         "overlap": "bbox",
         "segmenter": None,
@@ -146,8 +133,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         "guided": False,
         "photometric": {"enabled": False},
     },
-    # Our improvements (see the module docstring); chosen by measurements on synthetic pairs.
+    # The default: parallax-tolerant registration, photometric + descriptor + keypoint evidence, verified
+    # object-level regions (detector.registration / evidence / regions); chosen on real revisits.
     "default": {
+        "method": "parallax",
+        "overlap": "geometric",
+        "segmenter": None,
+        "missing": True,
+        "photometric": {"enabled": True},
+    },
+    # The first landing's default (one homography, thresholded change map), kept to measure against.
+    "homography": {
+        "method": "homography",
         "overlap": "geometric",
         "segmenter": None,
         "missing": True,
@@ -181,7 +178,18 @@ def _check_conf(c: dict[str, Any]) -> None:
     def num(v: Any) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool)
 
+    need(c["method"] in ("parallax", "homography", "paper"), "method", "'parallax', 'homography' or 'paper'")
     need(c["overlap"] in ("bbox", "geometric"), "overlap", "'bbox' or 'geometric'")
+    need(c["method"] != "parallax" or c["overlap"] == "geometric", "overlap", "'geometric' for method 'parallax'")
+    need(num(c["planar_share"]) and 0 < c["planar_share"], "planar_share", "a number > 0 (> 1: never planar)")
+    rg = c["registration"]
+    if not (isinstance(rg["k"], int) and rg["k"] >= 0 and num(rg["radius"]) and rg["radius"] > 0
+            and rg["smooth"] in (1, 3, 5)):
+        raise ConfigError(f"pipeline: registration needs k an integer ≥ 0, radius > 0 and smooth 1, 3 or 5; "
+                          f"got {rg!r}")
+    for k, v in c["regions"].items():
+        if not num(v) or v < 0 or not np.isfinite(v):
+            raise ConfigError(f"pipeline: regions.{k} must be a finite number ≥ 0, got {v!r}")
     need(c["model"] in ("homography", "fundamental"), "model", "'homography' or 'fundamental'")
     need(c["delta"] is None or (num(c["delta"]) and 0 <= c["delta"] < 1), "delta", "None or a number in [0, 1)")
     need(isinstance(c["margin"], int) and not isinstance(c["margin"], bool), "margin", "an integer")
@@ -287,93 +295,6 @@ def _dbscan(pts: np.ndarray, eps: float, min_pts: int) -> np.ndarray:
     return DBSCAN(eps=eps, min_samples=min_pts).fit(pts).labels_
 
 
-def chromaticity(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two-channel chromaticity (b, r share of b + g + r) and the brightness sum, float32.
-
-    Chromaticity ignores gain changes and, largely, shadows (they darken all channels alike)."""
-    f = bgr.astype(np.float32)
-    tot = f.sum(axis=2) + 1e-3
-    return np.stack([f[:, :, 0] / tot, f[:, :, 2] / tot], axis=2), tot
-
-
-def colour_corrected(ref: np.ndarray, query: np.ndarray, valid: np.ndarray, step: int = 3) -> np.ndarray:
-    """``ref`` mapped per channel by the affine map (gain, offset) that best explains ``query``.
-
-    Fitted by least squares over (a grid subsample of) the valid pixels, refitted without the worst 20 %
-    (the changes), so a global exposure, offset or white-balance change leaves no colour difference."""
-    sub = valid[::step, ::step]
-    out = np.empty(ref.shape, np.float32)
-    for ch in range(3):
-        r = ref[::step, ::step, ch][sub].astype(np.float32)
-        q = query[::step, ::step, ch][sub].astype(np.float32)
-        a, b = 1.0, 0.0
-        keep = slice(None)
-        for _ in range(2):
-            rk, qk = r[keep], q[keep]
-            if len(rk) < 50 or rk.std() < 1:
-                break
-            a = float(((rk - rk.mean()) * (qk - qk.mean())).mean() / rk.var())
-            b = float(qk.mean() - a * rk.mean())
-            res = np.abs(a * r + b - q)
-            keep = res <= np.partition(res, int(0.8 * (len(res) - 1)))[int(0.8 * (len(res) - 1))]
-        out[:, :, ch] = a * ref[:, :, ch] + b
-    return np.clip(out, 0, 255)
-
-
-def change_map(query: np.ndarray, ref_warped: np.ndarray, valid: np.ndarray, p: dict[str, Any],
-               search: int | None = None, ref_corrected: np.ndarray | None = None) -> np.ndarray:
-    """Per-pixel change in [0, 1] between two aligned BGR uint8 images (same size, working scale).
-
-    Two lighting-robust cues, the larger one counts:
-    - texture: ``1 − NCC_c`` of the grey images in a window, with the noise floor ``c`` added to the
-      (co)variances so that flat vs flat reads as "same" and texture vs flat as "changed"; gain and
-      offset cancel exactly;
-    - colour: the difference of chromaticities (``chroma`` = full change), after removing the frame's
-      median colour cast; ignored where either pixel is too dark for its colour to mean anything.
-    The minimum over ±``search`` px shifts of the reference forgives misregistration and parallax.
-    ``ref_corrected``: the reference after ``colour_corrected`` (computed here when not given).
-    """
-    k = (p["window"], p["window"])
-    c2 = float(p["noise"]) ** 2
-
-    def box(a: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(a, -1, k, borderType=cv2.BORDER_REFLECT)
-
-    gq = cv2.cvtColor(query, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    gr_all = cv2.cvtColor(ref_warped, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    mq = box(gq)
-    vq = np.maximum(box(gq * gq) - mq * mq, 0) + c2
-    use_colour = float(p["chroma"]) > 0 and valid.sum() > 100
-    if use_colour:
-        cq, tq = chromaticity(query)
-        if ref_corrected is None:
-            ref_corrected = colour_corrected(ref_warped, query, valid)
-        cr_all, tr_all = chromaticity(ref_corrected)
-        bright = (tq > p["min_brightness"]) & (tr_all > p["min_brightness"]) & valid
-        cq = box(cq)
-    best = None
-    s = int(p["search"] if search is None else search)
-    for dy in range(-s, s + 1):
-        for dx in range(-s, s + 1):
-            def shift(a: np.ndarray, dy: int = dy, dx: int = dx) -> np.ndarray:
-                return np.roll(a, (dy, dx), axis=(0, 1)) if (dx or dy) else a
-
-            gr = shift(gr_all)
-            mr = box(gr)
-            vr = np.maximum(box(gr * gr) - mr * mr, 0) + c2
-            cov = box(gq * gr) - mq * mr + c2
-            ch = 1.0 - cov / np.sqrt(vq * vr)
-            if use_colour:
-                d = cq - box(shift(cr_all))
-                dc = np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2) / float(p["chroma"])
-                dc[~(bright & shift(bright))] = 0.0
-                ch = np.maximum(ch, dc)
-            best = ch if best is None else np.minimum(best, ch)
-    ch = np.clip(best, 0.0, 1.0)
-    ch[~valid] = 0.0
-    return ch
-
-
 class Pipeline:
     """The detector: ``Pipeline(preset, conf, backend).compare(ref_image, query_image) -> Report``.
 
@@ -422,6 +343,10 @@ class Pipeline:
         Named in every output of ``fleetwatch eval`` / ``detect``, so a "paper" figure never hides that it
         ran without the paper's SuperPoint + SuperGlue or Mask R-CNN."""
         c, be, seg = self.conf, self.backend.name, self.conf["segmenter"]
+        if c["method"] == "parallax":
+            return (f"{be} keypoints; parallax-tolerant registration (H + per-cell match hypotheses, k "
+                    f"{c['registration']['k']}); photometric + descriptor + keypoint evidence; verified watershed "
+                    f"regions; the homography method where ≥ {c['planar_share']:.0%} of static matches follow H")
         if self.preset != "paper":
             return (f"{be} keypoints; {c['overlap']} overlap; segmenter {seg or 'none'}; photometric check "
                     f"{'on' if c['photometric']['enabled'] else 'off'}")
@@ -545,6 +470,14 @@ class Pipeline:
         fields["overlap"] = ov.polygon
         trace.overlap_mask = ov.mask
         trace.homography = ov.homography
+        if c["method"] == "parallax":
+            if ov.homography is None:
+                return cannot_compare("no usable homography between the views (degenerate or folded fit)",
+                                      **fields)
+            if self._planar(rf, qf, matches, all_matches, ov.homography) < c["planar_share"]:
+                return self._compare_parallax(ref, query, rf, qf, matches, all_matches, ov, fields, timings, trace)
+            # one homography explains the static scene (a plane, a pure rotation): no parallax to guard
+            # against, and the homography method's recall-oriented regions apply
         if c["guided"] and ov.homography is not None and all_matches is not None:
             ov.matches = self._guided(rf, qf, all_matches, ov.homography)
 
@@ -594,8 +527,9 @@ class Pipeline:
                 trace.selected.append(mask)
                 used |= inside & q_unm
                 n_u, n_m = int((inside & q_unm).sum()), int((inside & q_matched).sum())
-                regions.append(Region("segment", _box(mask), float(np.clip(score, 0, 1)), _polygon(mask), label,
-                                      n_m, n_u))
+                regions.append(Region(kind="added", source="segment", bbox=_box(mask),
+                                      score=float(np.clip(score, 0, 1)), polygon=_polygon(mask), label=label,
+                                      n_matched=n_m, n_unmatched=n_u))
             timings["segment"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
@@ -604,12 +538,75 @@ class Pipeline:
             regions += self._change_regions(small, change_full, left, qf.keypoints[q_matched], r_unm_pts,
                                             ov.mask, regions, eps_cap, query, ref, ov.homography)
         else:
-            regions += self._cluster_regions(left, qf.keypoints[q_matched], "cluster", eps_cap, trace, (qw, qh),
+            regions += self._cluster_regions(left, qf.keypoints[q_matched], "added", eps_cap, trace, (qw, qh),
                                              rf.keypoints)
             if c["missing"] and len(r_unm_pts):
                 regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh),
                                                  rf.keypoints)
         timings["regions"] = (time.perf_counter() - t) * 1e3
+        return Report(status="ok", regions=regions, **fields)
+
+    def _planar(self, rf: Features, qf: Features, matches: Matches, all_matches: Matches | None,
+                hmat: np.ndarray) -> float:
+        """Share of the static matches (epipolar or H consistent, any confidence) that H alone explains."""
+        from detector.registration import static_matches
+
+        px = float(self.conf["ransac_px"])
+        static, _ = static_matches(rf, qf, all_matches if all_matches is not None else matches, matches, hmat, px)
+        if len(static) == 0:
+            return 0.0
+        r = rf.keypoints[static.ref].reshape(-1, 1, 2).astype(np.float64)
+        err = np.linalg.norm(cv2.perspectiveTransform(r, hmat).reshape(-1, 2) - qf.keypoints[static.query], axis=1)
+        return float((err < px).mean())
+
+    def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, matches: Matches,
+                          all_matches: Matches | None, ov: Any, fields: dict[str, Any], timings: dict[str, float],
+                          trace: Trace) -> Report:
+        """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
+        from detector.evidence import keypoint_status, photometric, warp_reference
+        from detector.regions import propose, suppress, verify
+        from detector.registration import register
+
+        c = self.conf
+        qh, qw = query.shape[:2]
+        t = time.perf_counter()
+        q_dense, r_dense = self.backend.dense(query), self.backend.dense(ref)
+        timings["dense"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        reg = register(rf, qf, all_matches if all_matches is not None else matches, matches, ov.homography,
+                       q_dense, r_dense, float(c["ransac_px"]), int(c["registration"]["k"]),
+                       float(c["registration"]["radius"]), int(c["registration"]["smooth"]))
+        timings["register"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        p = c["photometric"]
+        scale = float(p["scale"])
+        mapping = reg.mapping(scale, (qw, qh))
+        hs, ws = mapping.shape[:2]
+        q_small = cv2.resize(query, (ws, hs), interpolation=cv2.INTER_AREA)
+        warped, inside = warp_reference(ref, mapping, scale)
+        inside &= cv2.resize(ov.mask.astype(np.uint8), (ws, hs), interpolation=cv2.INTER_NEAREST) > 0
+        change, valid = photometric(q_small, warped, inside, p)
+        trace.change = cv2.resize(change, (qw, qh), interpolation=cv2.INTER_LINEAR)
+        timings["photometric"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        q_kp, q_m, r_kp, r_m = keypoint_status(rf, qf, reg.static, ov.homography)
+        trace.query_matched, trace.ref_kp_in_query, trace.ref_matched = q_m, r_kp, r_m
+        fields["n_inliers"] = len(reg.static)
+        rc = c["regions"]
+        props = propose(change, valid, rc, scale)
+        ev = None if reg.cell_evidence is None else np.where(reg.cell_valid, reg.cell_evidence, 0.0)
+        grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
+        cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
+        props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale)
+        kept = suppress(props, float(rc["nms_overlap"]))
+        regions = [Region(kind=k.kind, source="change", bbox=self._scaled_box(k.mask, scale, scale, query.shape),
+                          score=float(np.clip(k.change, 0, 1)), polygon=_polygon(k.mask, scale),
+                          n_matched=k.n_matched, n_unmatched=k.n_unmatched) for k in kept]
+        trace.selected = [cv2.resize(k.mask.astype(np.uint8), (qw, qh), interpolation=cv2.INTER_NEAREST) > 0
+                          for k in kept]
+        timings["regions"] = (time.perf_counter() - t) * 1e3
+        log.debug("%d proposals, %d kept; rejected: %s", len(props), len(kept),
+                  "; ".join(f"{pp.box} {pp.why}" for pp in props if pp.why)[:2000])
         return Report(status="ok", regions=regions, **fields)
 
     def _guided(self, rf: Features, qf: Features, all_matches: Matches, hmat: np.ndarray) -> Matches:
@@ -660,7 +657,7 @@ class Pipeline:
             if n_u >= 1 and n_u - n_m >= margin:
                 yield m, inst.label, inst.score, inside
 
-    def _cluster_regions(self, pts: np.ndarray, matched_pts: np.ndarray | None, kind: str,
+    def _cluster_regions(self, pts: np.ndarray, matched_pts: np.ndarray | None, kind: RegionKind,
                          eps_cap: float | None, trace: Trace, size: tuple[int, int],
                          ref_kp: np.ndarray) -> list[Region]:
         """The paper's DBSCAN on leftover unmatched points; each cluster's box is its points' min/max.
@@ -692,7 +689,8 @@ class Pipeline:
                 n_m = _in_box(matched_pts, box)
             hull = cv2.convexHull(p.astype(np.float32)).reshape(-1, 2) if len(p) >= 3 else p
             score = float(len(p) / (len(p) + n_m))
-            out.append(Region(kind, box, score, [(int(x), int(y)) for x, y in hull], None, n_m, len(p)))
+            out.append(Region(kind=kind, source="cluster", bbox=box, score=score,
+                              polygon=[(int(x), int(y)) for x, y in hull], n_matched=n_m, n_unmatched=len(p)))
         return out
 
     def _change(self, ref: np.ndarray, query: np.ndarray, hmat: np.ndarray, overlap: np.ndarray
@@ -768,7 +766,15 @@ class Pipeline:
                         matched: np.ndarray, r_unm: np.ndarray, overlap: np.ndarray, taken: list[Region],
                         eps_cap: float | None, query: np.ndarray, ref: np.ndarray, hmat: np.ndarray
                         ) -> list[Region]:
-        """Connected components of the change map, supported by unmatched keypoints; added or missing."""
+        """The homography method's regions (the first default): connected components of the change map.
+
+        The change map is the query against the reference warped by one homography; a component needs
+        ``min_points`` unmatched keypoints (so regions are object-sized), must stay changed when the
+        reference may shift ±``verify_search`` px (parallax, repeated texture), is split into DBSCAN
+        clusters of its points when larger than ``max_region_frac`` of the overlap, is ``missing`` when its
+        reference side stands out from its surroundings (colour histograms) and the query side does not,
+        and may hold a second, nested object (``_nested``). Full-height slivers (``max_sliver``) are
+        dropped. What was measured for each rule is in BENCHMARKS.md ("The homography method")."""
         c = self.conf
         p = c["photometric"]
         ch = small["change"]
@@ -814,7 +820,7 @@ class Pipeline:
                 out += self._split(comp, ch, unm, r_unm, scale_pts, eps_cap, matched)
                 continue
             box = self._scaled_box(comp, sx, sy, query.shape)
-            if any(_iou(box, b) > 0.5 for b in taken_boxes):
+            if taken_boxes and box_iou([box], taken_boxes).max() > 0.5:
                 continue  # already reported as a segment
             bh, bw = box[3] - box[1], box[2] - box[0]
             if p["max_sliver"] and bh >= 0.9 * query.shape[0] and bh >= p["max_sliver"] * bw:
@@ -823,7 +829,8 @@ class Pipeline:
                 continue  # parallax or repetitive texture, not an object
             kind = self._added_or_missing(comp, small, n_u, n_r)
             score = float(np.clip(ch[comp].mean(), 0, 1))  # mean change inside the region
-            out.append(Region(kind, box, score, _polygon(comp, sx), None, n_m, n_u if kind == "cluster" else n_r))
+            out.append(Region(kind=kind, source="change", bbox=box, score=score, polygon=_polygon(comp, sx),
+                              n_matched=n_m, n_unmatched=n_u if kind == "added" else n_r))
             if p["nested"]:
                 out += self._nested(comp, box, kind, small, unm, r_unm, scale_pts, query.shape)
         return out
@@ -835,19 +842,19 @@ class Pipeline:
         return (max(0, int(np.floor(x0 / sx))), max(0, int(np.floor(y0 / sy))),
                 min(w, int(np.ceil(x1 / sx))), min(h, int(np.ceil(y1 / sy))))
 
-    def _added_or_missing(self, comp: np.ndarray, small: dict[str, Any], n_u: int, n_r: int) -> str:
-        """``cluster`` (added) or ``missing``: the foreign thing is the side that differs from its surroundings.
+    def _added_or_missing(self, comp: np.ndarray, small: dict[str, Any], n_u: int, n_r: int) -> RegionKind:
+        """``added`` or ``missing``: the foreign thing is the side that differs from its surroundings.
 
         The ring around the change is background in both images. Added: the query's region has colours its
         ring lacks (the reference's region looks like its ring); removed: the other way round. Colour
         histograms (Lab, Bhattacharyya distance) of region vs ring, query side against reference side.
         """
         if not self.conf["missing"]:
-            return "cluster"
+            return "added"
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15))
         ring = (cv2.dilate(comp.astype(np.uint8), k) > 0) & ~comp & small["valid"]
         if ring.sum() < 20:
-            return "cluster" if n_u >= n_r else "missing"
+            return "added" if n_u >= n_r else "missing"
 
         def dist(img: np.ndarray) -> float:
             hists = []
@@ -857,7 +864,7 @@ class Pipeline:
             return float(cv2.compareHist(hists[0], hists[1], cv2.HISTCMP_BHATTACHARYYA))
 
         dq, dr = dist(small["lab_q"]), dist(small["lab_r"])
-        return "missing" if dr > dq else "cluster"
+        return "missing" if dr > dq else "added"
 
     def _foreign(self, comp: np.ndarray, lab: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """Pixels of ``comp`` whose colour (``lab``, one side's Lab image) is rare in the ring around it
@@ -894,7 +901,7 @@ class Pipeline:
         sx, sy = small["scale"]
         out: list[Region] = []
         boxes = [box]
-        for kind, lab, pts in (("cluster", small["lab_q"], unm), ("missing", small["lab_r"], r_unm)):
+        for kind, lab, pts in (("added", small["lab_q"], unm), ("missing", small["lab_r"], r_unm)):
             if kind == primary and not p["nested_same"]:
                 continue
             fg = self._foreign(comp, lab, small["valid"]).astype(np.uint8)
@@ -914,11 +921,12 @@ class Pipeline:
                 if kind == "missing" and p["nested_outside"] > 0 and float((~own[m]).mean()) < p["nested_outside"]:
                     continue
                 b = self._scaled_box(m, sx, sy, shape)
-                if _area(b) < p["nested_min_frac"] * _area(box) or any(_iou(b, o) > p["nested_iou"] for o in boxes):
+                if _area(b) < p["nested_min_frac"] * _area(box) or box_iou([b], boxes).max() > p["nested_iou"]:
                     continue
                 boxes.append(b)
-                out.append(Region(kind, b, float(np.clip(small["change"][m].mean(), 0, 1)), _polygon(m, sx),
-                                  None, 0, int(nu[i])))
+                out.append(Region(kind=kind, source="change", bbox=b,
+                                  score=float(np.clip(small["change"][m].mean(), 0, 1)), polygon=_polygon(m, sx),
+                                  n_matched=0, n_unmatched=int(nu[i])))
         return out
 
     def _split(self, comp: np.ndarray, ch: np.ndarray, unm: np.ndarray, r_unm: np.ndarray, scale_pts: np.ndarray,
@@ -947,17 +955,9 @@ class Pipeline:
             if len(q) - n_m < c["margin"]:
                 continue
             hull = cv2.convexHull(q.astype(np.float32)).reshape(-1, 2)
-            out.append(Region("cluster", box, float(np.clip(sub.mean(), 0, 1)),
-                              [(int(x), int(y)) for x, y in hull], None, n_m, len(q)))
+            out.append(Region(kind="added", source="cluster", bbox=box, score=float(np.clip(sub.mean(), 0, 1)),
+                              polygon=[(int(x), int(y)) for x, y in hull], n_matched=n_m, n_unmatched=len(q)))
         return out
-
-
-def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
-    ix = max(0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def _area(b: tuple[int, int, int, int]) -> int:

@@ -179,7 +179,7 @@ def test_dbscan_eps_from_k_distance_knee():
 
 
 def test_cli_calibrate(tmp_path, frames, capsys):
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     d = tmp_path / "frames"
     d.mkdir()
@@ -224,7 +224,7 @@ def test_calibrated_eps_gives_no_cluster_on_a_change_free_sim_pair():
     pipe.conf["eps"] = cal.eps
     report, trace = pipe.compare_traced(frames[0], query.frame(0).image, delta=cal.delta)
     assert report.status == "ok" and report.n_matches > 20
-    assert [r for r in report.regions if r.kind == "cluster"] == []
+    assert [r for r in report.regions if r.source == "cluster"] == []
     unmatched = trace.query_kp[~trace.query_matched]
     per_frame = dbscan_eps(unmatched, k=5)
     assert len(set(_dbscan(unmatched, per_frame, 5)) - {-1}) >= 1
@@ -296,7 +296,7 @@ def test_cli_calibrate_a_clean_run_chooses_pairs_by_pose(tmp_path, capsys):
     """A run in the dataset format: pairs by the documented rule (here the camera slides sideways)."""
     from test_dataset import make_runs_dataset
 
-    from fleet.cli import main
+    from fleetwatch.cli import main
 
     root = make_runs_dataset(tmp_path / "ds")
     out = tmp_path / "cal.json"
