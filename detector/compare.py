@@ -53,7 +53,7 @@ class PipelineLike(Protocol):
     def extract(self, image: np.ndarray) -> Features: ...
 
     def compare(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
-                query_feats: Features | None, delta: float) -> Report: ...
+                query_feats: Features | None, delta: float, eps: float | None = None) -> Report: ...
 
 
 def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
@@ -233,7 +233,7 @@ class FrameComparison:
             if ref is None:
                 return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend)
             rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
-            return pipeline.compare(ref, img, rf, qf, delta)
+            return pipeline.compare(ref, img, rf, qf, delta, eps=reply.eps)
 
         best = reply.candidates[0]
         t2 = time.perf_counter()

@@ -374,12 +374,15 @@ class Pipeline:
         return self.backend.extract(_validate_image(image, "input"))
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
-                query_feats: Features | None = None, delta: float | None = None) -> Report:
-        """Compare ``query_image`` with ``ref_image`` (BGR/grey arrays or paths); see the module docstring."""
-        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta)[0]
+                query_feats: Features | None = None, delta: float | None = None, eps: float | None = None) -> Report:
+        """Compare ``query_image`` with ``ref_image`` (BGR/grey arrays or paths); see the module docstring.
+
+        ``delta`` / ``eps``: the camera's calibrated Δ and DBSCAN eps (the store's); None = the configured ones."""
+        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps)[0]
 
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
-                       query_feats: Features | None = None, delta: float | None = None) -> tuple[Report, Trace]:
+                       query_feats: Features | None = None, delta: float | None = None, eps: float | None = None
+                       ) -> tuple[Report, Trace]:
         """``compare`` plus the intermediate results (for the panel)."""
         c = self.conf
         trace = Trace()
@@ -440,7 +443,7 @@ class Pipeline:
 
         t_cmp = time.perf_counter()
         report = self._compare_matched(ref, query, ref_feats, query_feats, matches, fields, timings, trace,
-                                       all_matches)
+                                       all_matches, eps)
         timings["compare"] = (time.perf_counter() - t_cmp) * 1e3
         timings["total"] = (time.perf_counter() - t_all) * 1e3
         report.timings_ms = timings
@@ -450,7 +453,7 @@ class Pipeline:
 
     def _compare_matched(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features,
                          matches: Matches, fields: dict[str, Any], timings: dict[str, float],
-                         trace: Trace, all_matches: Matches | None = None) -> Report:
+                         trace: Trace, all_matches: Matches | None = None, eps: float | None = None) -> Report:
         from detector.overlap import compute_overlap
 
         c = self.conf
@@ -539,10 +542,10 @@ class Pipeline:
                                             ov.mask, regions, eps_cap, query, ref, ov.homography)
         else:
             regions += self._cluster_regions(left, qf.keypoints[q_matched], "added", eps_cap, trace, (qw, qh),
-                                             rf.keypoints)
+                                             rf.keypoints, eps)
             if c["missing"] and len(r_unm_pts):
                 regions += self._cluster_regions(r_unm_pts, None, "missing", eps_cap, trace, (qw, qh),
-                                                 rf.keypoints)
+                                                 rf.keypoints, eps)
         timings["regions"] = (time.perf_counter() - t) * 1e3
         return Report(status="ok", regions=regions, **fields)
 
@@ -659,17 +662,19 @@ class Pipeline:
 
     def _cluster_regions(self, pts: np.ndarray, matched_pts: np.ndarray | None, kind: RegionKind,
                          eps_cap: float | None, trace: Trace, size: tuple[int, int],
-                         ref_kp: np.ndarray) -> list[Region]:
+                         ref_kp: np.ndarray, given_eps: float | None = None) -> list[Region]:
         """The paper's DBSCAN on leftover unmatched points; each cluster's box is its points' min/max.
 
-        eps: the camera's calibrated one (``conf["eps"]``), else the k-distance knee of the reference
-        frame's keypoints (``EPS_FALLBACK_PX`` when it has none)."""
+        eps: the camera's calibrated one (``given_eps`` from the store, else ``conf["eps"]``), else the
+        k-distance knee of the reference frame's keypoints (``EPS_FALLBACK_PX`` when it has none)."""
         from detector.calibrate import EPS_FALLBACK_PX, dbscan_eps
 
         c = self.conf
         if len(pts) < c["min_pts"]:
             return []
-        if c["eps"] is not None:
+        if given_eps is not None:
+            eps = float(given_eps)
+        elif c["eps"] is not None:
             eps = float(c["eps"])
         else:
             eps = trace.eps if trace.eps is not None else dbscan_eps(ref_kp, k=c["min_pts"], fallback=EPS_FALLBACK_PX)

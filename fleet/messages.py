@@ -123,6 +123,7 @@ class Keyframe(msgspec.Struct):
 class ReferenceReply(msgspec.Struct, tag="refreply"):
     candidates: list[Keyframe]
     delta: float | None = None  # the store's calibrated Δ for this camera and backend
+    eps: float | None = None  # the store's calibrated DBSCAN eps (px) for this camera and backend (paper method)
     reason: str = ""  # why no candidate: empty store, nothing within limits...
     schema: int = SCHEMA_VERSION
 

@@ -364,15 +364,16 @@ class ReferenceStore:
                                              f"of the camera pose{detail}")
         chosen = [frames[c.index] for c in cands]
         feats: list[Any] = [None] * len(chosen)
-        delta = None
+        delta = eps = None
         if q.backend:
             feats = self.features(q.backend, chosen)
             cal = self.calibration(q.camera, q.backend)
             delta = None if cal is None else float(cal.delta)
+            eps = None if cal is None or cal.eps is None else float(cal.eps)
             self.save_cache(min_interval_s=30.0)  # lazily extracted features: persisted now and then, and at exit
         kfs = [Keyframe(f.keyframe_id, f.camera, f.stamp, f.camera_pose, c.distance, c.angle_deg, f.jpeg, ft)
                for f, c, ft in zip(chosen, cands, feats, strict=True)]
-        return ReferenceReply(kfs, delta=delta)
+        return ReferenceReply(kfs, delta=delta, eps=eps)
 
     def calibrations(self, name: str, camera: str | None = None) -> dict[str, Any]:
         cams = [camera] if camera else sorted(self.by_camera)

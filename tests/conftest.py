@@ -253,7 +253,8 @@ class DiffPipeline:
     def extract(self, img: Any) -> Any:
         return self.backend.extract(img)
 
-    def compare(self, ref_img: Any, query_img: Any, ref_feats: Any, query_feats: Any, delta: float) -> Any:
+    def compare(self, ref_img: Any, query_img: Any, ref_feats: Any, query_feats: Any, delta: float,
+                eps: float | None = None) -> Any:
         import cv2
         import numpy as np
 

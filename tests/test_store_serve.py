@@ -74,6 +74,7 @@ def test_lookup_by_pose_returns_nearest_admissible_candidates(served):
     assert r.candidates[0].features is not None and r.candidates[0].features.backend == "orb"
     assert r.candidates[0].jpeg[:2] == b"\xff\xd8"
     assert r.delta is not None and 0.0 <= r.delta < 1.0  # self-calibrated from the clean run
+    assert r.eps is not None and r.eps > 0  # DBSCAN eps calibrated once for the camera, sent with Δ
 
 
 def test_lookup_refuses_beyond_distance_and_angle_limits(served):
