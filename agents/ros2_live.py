@@ -61,6 +61,7 @@ OPTIONS = ("pose_topic", "camera_info_topic", "base_frame", "map_frame", "camera
 KEY_FORMATS = ("rmw_zenoh", "bridge")
 TF_KEEP = 2000  # samples kept per /tf edge (~100 s at 20 Hz)
 IMAGE_QUEUE = 4
+SMALL_QUEUE = 4096  # poses, camera info and transforms waiting for ``events()`` (~3 min of 20 Hz odometry)
 
 
 @dataclass
@@ -69,7 +70,7 @@ class LiveCounts:
     poses: int = 0
     lost: int = 0  # sequence-number gaps in rmw_zenoh attachments
     no_attachment: int = 0
-    dropped: int = 0  # images replaced by newer ones before they were taken, or poses without a transform
+    dropped: int = 0  # images replaced by newer ones before taken, poses without a transform, or queue full
     bad: int = 0  # samples that did not decode or had a type fleetwatch does not read
 
 
@@ -107,7 +108,7 @@ class Ros2Source(Source):
         self.tf = TfTree()
         self.model: CameraModel | None = None
         self._images: queue.Queue = queue.Queue(maxsize=IMAGE_QUEUE)
-        self._small: queue.Queue = queue.Queue()
+        self._small: queue.Queue = queue.Queue(maxsize=SMALL_QUEUE)
         self._subs: list[Any] = []
         self._stop: threading.Event | Any = threading.Event()
         self._last_seq: dict[bytes, int] = {}
@@ -171,7 +172,10 @@ class Ros2Source(Source):
 
     def _enqueue(self, role: str) -> Any:
         def cb(sample: Any) -> None:
-            self._small.put((role, *self._sample(sample)))
+            try:  # never block a Zenoh callback thread; a consumer that stopped taking loses the newest
+                self._small.put_nowait((role, *self._sample(sample)))
+            except queue.Full:
+                self.counts.dropped += 1
         return cb
 
     def close(self) -> None:

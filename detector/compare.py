@@ -22,7 +22,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
 import msgspec
@@ -80,6 +80,20 @@ def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
         smaller = np.minimum(box_area(a)[:, None], box_area(b)[None, :])
         hit = ((inter > 0) & ((box_iou(a, b) >= iou) | (inter >= 0.5 * smaller))).any(axis=1)
     return [r for r, h, v in zip(regions, hit, seen, strict=True) if h or not v]
+
+
+def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[], Report | None]]], iou: float
+            ) -> tuple[Report, str]:
+    """Multi-reference confirmation: the first of the ``seconds`` (name, comparison against another
+    reference) that compares ``ok`` keeps the regions it ``confirmed``; returns the report and that
+    reference's name ("" when none could be compared: one reference is all there is, the regions stand).
+    A comparison may return None (its reference could not be read)."""
+    for name, run in seconds:
+        second = run()
+        if second is not None and second.status == "ok":
+            kept = confirmed(report.regions, second.regions, iou, second.overlap)
+            return msgspec.structs.replace(report, regions=kept), name
+    return report, ""
 
 
 class StoreClient:
@@ -241,14 +255,9 @@ class FrameComparison:
         t_compare = (time.perf_counter() - t2) * 1e3
         confirmed_by = ""
         if self.sc["confirm"] and report.status == "ok" and report.regions and len(reply.candidates) >= 2:
-            for other in reply.candidates[1:]:
-                second = compare(other)
-                if second.status != "ok":
-                    continue
-                keep = confirmed(report.regions, second.regions, float(self.sc["confirm_iou"]), second.overlap)
-                confirmed_by = other.keyframe_id
-                report = msgspec.structs.replace(report, regions=keep)
-                break
+            report, confirmed_by = confirm(
+                report, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]),
+                float(self.sc["confirm_iou"]))
         t_confirm = (time.perf_counter() - t2) * 1e3 - t_compare
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync

@@ -292,22 +292,18 @@ def _score(job: Job, gt: GroundTruth, size: tuple[int, int], boxes: list, polygo
 def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: Any, delta: float,
              cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]], iou: float
              ) -> tuple[Any, str]:
-    """The detector service's multi-reference confirmation (``detector.compare.confirmed``): the first of the
-    other references that can be compared keeps only the regions it shows too; none → the regions stand."""
-    import msgspec
+    """The detector service's multi-reference confirmation (``detector.compare.confirm``) over the frame's
+    other references by pose."""
+    from detector.compare import confirm
 
-    from detector.compare import confirmed
-
-    for key, load in job.others:
+    def against(key: Any, load: Callable[[], np.ndarray]) -> Any:
         try:
             img, feats = cached(key, load)
         except DatasetError:
-            continue
-        second = pipeline.compare(img, query, ref_feats=feats, query_feats=q_feats, delta=delta)
-        if second.status == "ok":
-            kept = confirmed(report.regions, second.regions, iou, second.overlap)
-            return msgspec.structs.replace(report, regions=kept), str(key[1])
-    return report, ""
+            return None
+        return pipeline.compare(img, query, ref_feats=feats, query_feats=q_feats, delta=delta)
+
+    return confirm(report, ((str(k[1]), lambda k=k, ld=ld: against(k, ld)) for k, ld in job.others), iou)
 
 
 def make_pipeline(conf: dict[str, Any]) -> Any:

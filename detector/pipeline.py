@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -330,6 +331,7 @@ class Pipeline:
             import sklearn.neighbors  # noqa: F401
 
         self.segmenter = None
+        self._dense_cache: OrderedDict[bytes, Any] = OrderedDict()  # image digest → dense map (``_dense``)
         if self.conf["segmenter"] is not None:
             from detector.segment import get_segmenter
 
@@ -477,8 +479,12 @@ class Pipeline:
             if ov.homography is None:
                 return cannot_compare("no usable homography between the views (degenerate or folded fit)",
                                       **fields)
-            if self._planar(rf, qf, matches, all_matches, ov.homography) < c["planar_share"]:
-                return self._compare_parallax(ref, query, rf, qf, matches, all_matches, ov, fields, timings, trace)
+            from detector.registration import static_matches
+
+            static, _, on_plane = static_matches(rf, qf, all_matches if all_matches is not None else matches,
+                                                 matches, ov.homography, float(c["ransac_px"]))
+            if (float(on_plane.mean()) if len(static) else 0.0) < c["planar_share"]:
+                return self._compare_parallax(ref, query, rf, qf, static, ov, fields, timings, trace)
             # one homography explains the static scene (a plane, a pure rotation): no parallax to guard
             # against, and the homography method's recall-oriented regions apply
         if c["guided"] and ov.homography is not None and all_matches is not None:
@@ -549,22 +555,25 @@ class Pipeline:
         timings["regions"] = (time.perf_counter() - t) * 1e3
         return Report(status="ok", regions=regions, **fields)
 
-    def _planar(self, rf: Features, qf: Features, matches: Matches, all_matches: Matches | None,
-                hmat: np.ndarray) -> float:
-        """Share of the static matches (epipolar or H consistent, any confidence) that H alone explains."""
-        from detector.registration import static_matches
+    def _dense(self, image: np.ndarray) -> Any:
+        """The backend's dense map of ``image``, kept for the last few images: the detector service and
+        ``fleetwatch eval`` compare one query with a second reference (confirmation), and consecutive frames
+        with the same reference, so a map is computed once per image, not once per comparison."""
+        import hashlib
 
-        px = float(self.conf["ransac_px"])
-        static, _ = static_matches(rf, qf, all_matches if all_matches is not None else matches, matches, hmat, px)
-        if len(static) == 0:
-            return 0.0
-        r = rf.keypoints[static.ref].reshape(-1, 1, 2).astype(np.float64)
-        err = np.linalg.norm(cv2.perspectiveTransform(r, hmat).reshape(-1, 2) - qf.keypoints[static.query], axis=1)
-        return float((err < px).mean())
+        key = hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest() + bytes(str(image.shape),
+                                                                                               "ascii")
+        if key in self._dense_cache:
+            self._dense_cache.move_to_end(key)
+            return self._dense_cache[key]
+        dense = self.backend.dense(image)
+        self._dense_cache[key] = dense
+        while len(self._dense_cache) > 4:
+            self._dense_cache.popitem(last=False)
+        return dense
 
-    def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, matches: Matches,
-                          all_matches: Matches | None, ov: Any, fields: dict[str, Any], timings: dict[str, float],
-                          trace: Trace) -> Report:
+    def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, static: Matches,
+                          ov: Any, fields: dict[str, Any], timings: dict[str, float], trace: Trace) -> Report:
         """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
         from detector.evidence import keypoint_status, photometric, warp_reference
         from detector.regions import propose, suppress, verify
@@ -573,11 +582,10 @@ class Pipeline:
         c = self.conf
         qh, qw = query.shape[:2]
         t = time.perf_counter()
-        q_dense, r_dense = self.backend.dense(query), self.backend.dense(ref)
+        q_dense, r_dense = self._dense(query), self._dense(ref)
         timings["dense"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        reg = register(rf, qf, all_matches if all_matches is not None else matches, matches, ov.homography,
-                       q_dense, r_dense, float(c["ransac_px"]), int(c["registration"]["k"]),
+        reg = register(rf, qf, static, ov.homography, q_dense, r_dense, int(c["registration"]["k"]),
                        float(c["registration"]["radius"]), int(c["registration"]["smooth"]))
         timings["register"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()

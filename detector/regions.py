@@ -6,7 +6,7 @@ the background between them joins into frame-sized components, and cutting them 
 
 1. **Proposals** (``propose``): the watershed basins of the smoothed change map above ``low``, grown
    from its h-maxima (peaks at least ``prominence`` above their surroundings). Each basin is one peak's
-   region, so neighbouring objects part at the saddle between them (some 20–40 proposals per frame).
+   region, so neighbouring objects part at the saddle between them (generous: most fail verification).
    Proposing the connected components as well (holes filled, for large flat objects) was tried and
    dropped: no gain on the dev set, false alarms on its change-free frames, and boxes spilling over the
    depth edges next to an object (``tests/test_parallax.py``).
@@ -43,6 +43,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from fleet.geometry import box_area, box_intersection
 
 DEFAULT_CONF: dict[str, Any] = {
     "low": 0.4,  # change above this can belong to a region (watershed mask)
@@ -172,15 +174,10 @@ def suppress(props: list[Proposal], overlap: float) -> list[Proposal]:
     """Kept proposals, most changed first; one that overlaps a kept one by > ``overlap`` of the smaller box goes."""
     keep: list[Proposal] = []
     for p in sorted((p for p in props if not p.why), key=lambda p: -p.change):
-        a = p.box
-        dup = False
-        for k in keep:
-            b = k.box
-            inter = max(0, min(a[2], b[2]) - max(a[0], b[0])) * max(0, min(a[3], b[3]) - max(a[1], b[1]))
-            small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
-            if inter > overlap * small:
-                dup = True
-                break
-        if not dup:
-            keep.append(p)
+        if keep:
+            boxes = [k.box for k in keep]
+            smaller = np.minimum(box_area([p.box])[0], box_area(boxes))
+            if (box_intersection([p.box], boxes)[0] > overlap * smaller).any():
+                continue
+        keep.append(p)
     return keep

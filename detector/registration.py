@@ -23,7 +23,7 @@ How (``register``):
 Measured side by side in BENCHMARKS.md ("Detection on real imagery", ``benchmarks/real_benchmark.py``
 with ``--conf``): the correction off (``k = 0``: H alone) against on. Tried during development and not
 kept: hypotheses along each cell's epipolar line (fewer false regions on the TUM parallax pairs, but new
-objects explained away: half the dev set's recall lost), and dense optical flow (OpenCV DIS, forward–
+objects explained away: dev-set recall fell), and dense optical flow (OpenCV DIS, forward–
 backward checked) as a residual alignment (unconstrained displacements on low-texture floors and walls,
 no gain).
 """
@@ -54,12 +54,10 @@ class Registration:
     """Query ↔ reference geometry, query pixels unless said otherwise."""
 
     homography: np.ndarray  # 3×3 reference → query
-    fundamental: np.ndarray | None  # 3×3 (x_q^T F x_r = 0), None when it could not be fitted
     static: Matches  # mutual candidates consistent with F or H: the scene that is still there
     cell_offsets: np.ndarray  # [h x w x 2] correction (reference px) added to H⁻¹(cell centre)
     cell_evidence: np.ndarray | None  # [h x w] 1 − descriptor cosine at the registered position (None: no map)
     cell_valid: np.ndarray  # [h x w] bool: the cell's H⁻¹ lies inside the reference
-    grid_size: tuple[int, int]  # (w, h) px of the image the cell grid was laid on (query)
 
     def mapping(self, scale: float, query_size: tuple[int, int]) -> np.ndarray:
         """float32 [H' x W' x 2]: for each pixel of the query at ``scale``, its counterpart in the reference
@@ -100,14 +98,16 @@ def sample_dense(dense: DenseMap, pts: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def static_matches(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hmat: np.ndarray,
-                   px: float) -> tuple[Matches, np.ndarray | None]:
-    """Mutual candidates consistent with the pair's epipolar geometry (F from ``fit``) or with H."""
+                   px: float) -> tuple[Matches, np.ndarray | None, np.ndarray]:
+    """Mutual candidates consistent with the pair's epipolar geometry (F from ``fit``) or with H, the
+    fundamental matrix (None when it could not be fitted), and which of the static matches follow H."""
     if len(all_matches) == 0:
-        return all_matches, None
+        return all_matches, None, np.zeros(0, bool)
     r = rf.keypoints[all_matches.ref].astype(np.float64)
     q = qf.keypoints[all_matches.query].astype(np.float64)
     proj = cv2.perspectiveTransform(r.reshape(-1, 1, 2), hmat).reshape(-1, 2)
-    ok = np.linalg.norm(proj - q, axis=1) < px
+    on_plane = np.linalg.norm(proj - q, axis=1) < px
+    ok = on_plane.copy()
     fmat = None
     if len(fit) >= 8:
         fr = rf.keypoints[fit.ref].astype(np.float64)
@@ -122,16 +122,12 @@ def static_matches(rf: Features, qf: Features, all_matches: Matches, fit: Matche
             d = np.abs((lines * np.c_[q, np.ones(len(q))]).sum(1)) / np.maximum(np.hypot(lines[:, 0], lines[:, 1]),
                                                                              1e-12)
             ok |= d < px
-    return all_matches.subset(ok), fmat
+    return all_matches.subset(ok), fmat, on_plane[ok]
 
 
-def register(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hmat: np.ndarray,
-             q_dense: DenseMap | None, r_dense: DenseMap | None, px: float = 3.0, k: int = 8,
-             radius: float = 96.0, smooth: int = 5) -> Registration:
-    """H + static matches + per-cell corrections (see the module docstring)."""
-    static, fmat = static_matches(rf, qf, all_matches, fit, hmat, px)
-    if len(static) < 8:
-        fmat = None
+def register(rf: Features, qf: Features, static: Matches, hmat: np.ndarray, q_dense: DenseMap | None,
+             r_dense: DenseMap | None, k: int = 8, radius: float = 96.0, smooth: int = 5) -> Registration:
+    """Per-cell corrections of H from the ``static`` matches (``static_matches``); see the module docstring."""
     qw, qh = qf.image_size
     grid = q_dense.size if q_dense is not None else (qw // CELL * CELL, qh // CELL * CELL)
     cc = cell_centres(grid)
@@ -144,7 +140,7 @@ def register(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hma
     valid = ((base[:, 0] >= 0) & (base[:, 0] < rw) & (base[:, 1] >= 0) & (base[:, 1] < rh)).reshape(gh, gw)
     offsets = np.zeros((gh, gw, 2), np.float32)
     if q_dense is None or r_dense is None:
-        return Registration(hmat, fmat, static, offsets, None, valid, grid)
+        return Registration(hmat, static, offsets, None, valid)
     hyps = [base]
     if len(static) and k > 0:
         from scipy.spatial import cKDTree
@@ -168,7 +164,7 @@ def register(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hma
     chosen = cand[np.arange(len(flat)), best] - base
     # The offset field is piecewise smooth: a cell takes the median of its neighbourhood's choices, so an
     # object a few cells wide gets its surroundings' offset (it has no counterpart of its own to choose) and
-    # a lone cell that found a look-alike along its epipolar line falls back in line.
+    # a lone cell whose best hypothesis landed on a look-alike falls back in line.
     offsets = chosen.reshape(gh, gw, 2).astype(np.float32)
     if smooth > 1:  # OpenCV's float median takes 3 or 5
         offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(offsets[..., i]), int(smooth)) for i in range(2)], -1)
@@ -179,5 +175,5 @@ def register(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hma
     sim = np.einsum("cn,cnk->nk", q_dense.feats.reshape(q_dense.feats.shape[0], -1), desc)
     sim[~inside] = -1.0
     evidence = (1.0 - sim.max(1)).reshape(gh, gw).astype(np.float32)
-    return Registration(hmat, fmat, static, offsets, evidence, valid, grid)
+    return Registration(hmat, static, offsets, evidence, valid)
 

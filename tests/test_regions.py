@@ -39,11 +39,13 @@ def test_points_at_another_depth_are_static_matches_and_outliers_are_not():
     m = len(ref) + 20
     all_m = Matches(np.arange(m), np.arange(m), np.ones(m, np.float32))
     hmat, _ = cv2.findHomography(ref[:n], query[:n])  # the wall's plane
-    static, fmat = static_matches(rf, qf, all_m, all_m.subset(np.arange(m) < len(ref)), hmat, 3.0)
+    static, fmat, on_plane = static_matches(rf, qf, all_m, all_m.subset(np.arange(m) < len(ref)), hmat, 3.0)
     kept = set(static.query.tolist())
     assert fmat is not None
     assert all(i in kept for i in range(len(ref))), "a point on the table is evidence of nothing"
     assert sum(i in kept for i in range(len(ref), m)) <= 2, "random matches are not the static scene"
+    on_wall = static.query[on_plane]
+    assert set(range(n)) <= set(on_wall.tolist()) and not set(range(n, len(ref))) & set(on_wall.tolist())
 
 
 def test_register_without_a_dense_map_keeps_the_homography():
@@ -51,7 +53,7 @@ def test_register_without_a_dense_map_keeps_the_homography():
     rf, qf = _feats(ref), _feats(query)
     all_m = Matches(np.arange(len(ref)), np.arange(len(ref)), np.ones(len(ref), np.float32))
     hmat, _ = cv2.findHomography(ref[:n], query[:n])
-    reg = register(rf, qf, all_m, all_m, hmat, None, None)
+    reg = register(rf, qf, all_m, hmat, None, None)
     assert reg.cell_evidence is None and not reg.cell_offsets.any()
     m = reg.mapping(0.5, (640, 480))
     assert m.shape == (240, 320, 2)

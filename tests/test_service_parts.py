@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from detector.compare import confirmed
+from detector.compare import confirm, confirmed
 from detector.ownership import Camera, Item, Ownership, rendezvous_owner
 from detector.poses import PoseBuffer
 from detector.publish import ServiceStats
@@ -140,6 +140,23 @@ def test_confirmation_keeps_regions_the_other_reference_shows_too():
     # IoU ≥ 0.1 keeps the first; the third is kept as the second's box covers half of the smaller box
     assert confirmed(first, second, 0.1) == [first[0], first[2]]
     assert confirmed(first, [], 0.1) == [] and confirmed([], second, 0.1) == []
+
+
+def test_confirmation_takes_the_first_reference_that_compares():
+    from fleet.report import Report, cannot_compare
+
+    first = Report(status="ok", regions=[region((0, 0, 10, 10)), region((50, 50, 60, 60))])
+    ok = Report(status="ok", regions=[region((1, 1, 11, 11))])
+    calls = []
+
+    def run(name, rep):
+        return name, lambda: calls.append(name) or rep
+
+    out, by = confirm(first, [run("blurred", cannot_compare("too few matches")), run("unreadable", None),
+                              run("good", ok), run("never", ok)], 0.1)
+    assert by == "good" and calls == ["blurred", "unreadable", "good"]
+    assert out.regions == first.regions[:1]
+    assert confirm(first, [run("blurred", cannot_compare("x"))], 0.1) == (first, "")
 
 
 def test_a_region_the_other_reference_cannot_see_stands():
