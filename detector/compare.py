@@ -7,13 +7,18 @@ calibrated Δ (or fleet.toml's). A frame that cannot be compared is a ``cannot_c
 reason (no pose yet, corrupt JPEG, no reference near this pose, store silent): never a silent "no anomaly".
 
 **Multi-reference confirmation.** When the best reference yields regions and the store returned ≥ 2
-candidates, the frame is compared with the next candidate too, and a region is kept only if a region of
-that second comparison overlaps it (IoU ≥ ``confirm_iou`` or ≥ half of the smaller box). A "change" that
-only one reference disagrees with — a reference frame with motion blur, a person walking through the
-clean run, a bad registration — is dropped. A region outside the second reference's overlap (the other
-view does not see that place) is neither confirmed nor refuted and stands; when the second comparison
-cannot be made at all, the first one's regions stand (one reference is all there is). The extra
-comparison runs only for frames with regions, so change-free frames cost one comparison.
+candidates, the frame is compared with the next candidate too. A region stands when a region of that
+second comparison overlaps it (IoU ≥ ``confirm_iou`` or ≥ half of the smaller box) — confirmed — or when
+the second comparison gives no reason to drop it; it is refuted only by positive evidence: the second
+reference sees the place (the box centre lies in its overlap) *and* holds the box's content (at least
+half of the query's keypoints in the box are static matches against it, of at least ``MIN_POINTS``). So a
+"change" that only one reference disagrees with — a reference frame with motion blur, a person walking
+through the clean run, an object the first view hid — is dropped, while a change that the second
+comparison merely failed to propose or verify (a farther, more oblique view) stays: on the real dev set,
+dropping every region the second comparison did not also report removed as many true regions as false
+ones (BENCHMARKS.md). When the second comparison cannot be made at all, the first one's regions stand
+(one reference is all there is). The extra comparison runs only for frames with regions, so change-free
+frames cost one comparison.
 """
 
 from __future__ import annotations
@@ -55,13 +60,41 @@ class PipelineLike(Protocol):
     def compare(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
                 query_feats: Features | None, delta: float, eps: float | None = None) -> Report: ...
 
+    def compare_traced(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
+                       query_feats: Features | None, delta: float, eps: float | None = None
+                       ) -> tuple[Report, Any]:
+        """``compare`` and its trace (``query_matched``: the query keypoints statically matched; may be None)."""
+        ...
+
+
+MIN_POINTS = 5  # query keypoints a box needs before the second reference's matches there are evidence
+
+
+def content_present(regions: Sequence[Region], query_kp: np.ndarray, query_matched: np.ndarray) -> np.ndarray:
+    """Per region: does the other reference hold the box's content? At least half of the query's keypoints
+    in the box are static matches against it (an added object's points find no counterpart in a reference
+    without it; a removed object's background finds none in a reference where the object hides it). A box
+    with fewer than ``MIN_POINTS`` keypoints cannot tell and counts as held (refutable, as before)."""
+    out = np.ones(len(regions), bool)
+    if len(query_kp) == 0 or len(query_matched) != len(query_kp):
+        return out
+    x, y = query_kp[:, 0], query_kp[:, 1]
+    for i, r in enumerate(regions):
+        x0, y0, x1, y1 = r.bbox
+        inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+        n = int(inside.sum())
+        if n >= MIN_POINTS:
+            out[i] = 2 * int(query_matched[inside].sum()) >= n
+    return out
+
 
 def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
-              other_overlap: Sequence[tuple[int, int]] = ()) -> list[Region]:
+              other_overlap: Sequence[tuple[int, int]] = (), present: np.ndarray | None = None) -> list[Region]:
     """The regions that a region of the other comparison shows too (box IoU ≥ ``iou``, or an overlap that
-    covers half of the smaller box), and those the other comparison could not see: a region whose box
+    covers half of the smaller box), and those the other comparison does not refute: a region whose box
     centre lies outside ``other_overlap`` (the other reference's overlap polygon in query pixels; empty =
-    unknown, everything counts as seen) is neither confirmed nor refuted, so it stands."""
+    unknown, everything counts as seen), or whose content the other reference does not hold
+    (``present[i]`` False, see ``content_present``; None = unknown, held), stands."""
     if not regions:
         return []
     seen = np.ones(len(regions), bool)
@@ -72,6 +105,7 @@ def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
         for i, r in enumerate(regions):
             cx, cy = (r.bbox[0] + r.bbox[2]) / 2, (r.bbox[1] + r.bbox[3]) / 2
             seen[i] = cv2.pointPolygonTest(poly, (float(cx), float(cy)), False) >= 0
+    held = np.ones(len(regions), bool) if present is None else np.asarray(present, bool)
     hit = np.zeros(len(regions), bool)
     if others:
         a = [r.bbox for r in regions]
@@ -79,19 +113,28 @@ def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
         inter = box_intersection(a, b)
         smaller = np.minimum(box_area(a)[:, None], box_area(b)[None, :])
         hit = ((inter > 0) & ((box_iou(a, b) >= iou) | (inter >= 0.5 * smaller))).any(axis=1)
-    return [r for r, h, v in zip(regions, hit, seen, strict=True) if h or not v]
+    return [r for r, h, v, p in zip(regions, hit, seen, held, strict=True) if h or not v or not p]
 
 
-def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[], Report | None]]], iou: float
-            ) -> tuple[Report, str]:
+Second = tuple[Report, "np.ndarray | None"]  # a comparison against another reference + its query_matched flags
+
+
+def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[], Second | None]]], iou: float,
+            query_kp: np.ndarray | None = None) -> tuple[Report, str]:
     """Multi-reference confirmation: the first of the ``seconds`` (name, comparison against another
-    reference) that compares ``ok`` keeps the regions it ``confirmed``; returns the report and that
-    reference's name ("" when none could be compared: one reference is all there is, the regions stand).
-    A comparison may return None (its reference could not be read)."""
+    reference, with the query keypoints it found statically matched or None) that compares ``ok`` keeps
+    the regions it ``confirmed``; returns the report and that reference's name ("" when none could be
+    compared: one reference is all there is, the regions stand). A comparison may return None (its
+    reference could not be read). ``query_kp``: the query's keypoints (query pixels)."""
     for name, run in seconds:
-        second = run()
-        if second is not None and second.status == "ok":
-            kept = confirmed(report.regions, second.regions, iou, second.overlap)
+        out = run()
+        if out is None:
+            continue
+        second, matched = out
+        if second.status == "ok":
+            present = (None if matched is None or query_kp is None
+                       else content_present(report.regions, query_kp, matched))
+            kept = confirmed(report.regions, second.regions, iou, second.overlap, present)
             return msgspec.structs.replace(report, regions=kept), name
     return report, ""
 
@@ -242,22 +285,23 @@ class FrameComparison:
             return fail(why, camera_pose=pose)
         self.stats.set_delta(frame.robot_id, frame.camera, delta)
 
-        def compare(kf: messages.Keyframe) -> Report:
+        def compare(kf: messages.Keyframe) -> Second:
             ref = self._reference_image(kf)
             if ref is None:
-                return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend)
+                return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
             rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
-            return pipeline.compare(ref, img, rf, qf, delta, eps=reply.eps)
+            rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps)
+            return rep, getattr(trace, "query_matched", None)
 
         best = reply.candidates[0]
         t2 = time.perf_counter()
-        report = compare(best)
+        report, _ = compare(best)
         t_compare = (time.perf_counter() - t2) * 1e3
         confirmed_by = ""
         if self.sc["confirm"] and report.status == "ok" and report.regions and len(reply.candidates) >= 2:
             report, confirmed_by = confirm(
                 report, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]),
-                float(self.sc["confirm_iou"]))
+                float(self.sc["confirm_iou"]), qf.keypoints)
         t_confirm = (time.perf_counter() - t2) * 1e3 - t_compare
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync

@@ -301,9 +301,11 @@ def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: A
             img, feats = cached(key, load)
         except DatasetError:
             return None
-        return pipeline.compare(img, query, ref_feats=feats, query_feats=q_feats, delta=delta)
+        rep, trace = pipeline.compare_traced(img, query, ref_feats=feats, query_feats=q_feats, delta=delta)
+        return rep, getattr(trace, "query_matched", None)
 
-    return confirm(report, ((str(k[1]), lambda k=k, ld=ld: against(k, ld)) for k, ld in job.others), iou)
+    return confirm(report, ((str(k[1]), lambda k=k, ld=ld: against(k, ld)) for k, ld in job.others), iou,
+                   None if q_feats is None else q_feats.keypoints)
 
 
 def make_pipeline(conf: dict[str, Any]) -> Any:

@@ -24,7 +24,14 @@ the background between them joins into frame-sized components, and cutting them 
      query's content absent from the reference is ``added``, the reference's absent from the query
      ``missing``;
    - where the backend has a dense descriptor map, its evidence peaks at ≥ ``min_descriptor`` in the box;
-   the keypoint rule always, and ``votes`` of the other (soft) cues must hold.
+   - **its surroundings are seen by both views**: of the reference's keypoints around the box (a ring as
+     wide as the box's larger side, at least 16 px, mapped into the query), at least ``min_context``
+     are static matches. A new object stands on a surface, in front of a wall, that both views see, so
+     the reference's features around it find their counterparts; content the reference never saw —
+     beyond its field of view, behind a foreground edge at a large baseline — has surroundings that
+     find none, and a change cannot be told there from "not seen". On the TUM change-free pairs this
+     test removes half of the false regions that pass every other cue (BENCHMARKS.md);
+   the keypoint rule and the context always, and ``votes`` of the other (soft) cues must hold.
    Each cue alone separates true from false proposals only partly (the keypoint rule best); requiring all
    of them is what brings the false regions down (``votes`` 3 against 2 in BENCHMARKS.md). The
    thresholds are absolute and were chosen on real imagery; on the simulator and on generated pairs the
@@ -58,6 +65,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "max_ncc": 0.6,  # best NCC of the box's content within ±search px of the other image, both ways
     "search": 32,  # px (full resolution) searched for the content's counterpart
     "min_descriptor": 0.6,  # peak dense-descriptor evidence in the box (when the backend has a dense map)
+    "min_context": 0.2,  # share of the reference's keypoints around the box that are static matches
     "votes": 3,  # of the available soft cues (change, NCC, descriptor) this many must pass (all when fewer)
     "nms_overlap": 0.3,  # share of the smaller box two regions may overlap before one is dropped
 }
@@ -75,6 +83,7 @@ class Proposal:
     n_matched: int = 0
     ncc: float = 1.0
     descriptor: float | None = None
+    context: float = 1.0  # share of the reference's keypoints around the box that are static matches
     why: str = ""  # the first test it failed ("" = kept)
 
 
@@ -129,6 +138,15 @@ def best_ncc(a: np.ndarray, b: np.ndarray, box: tuple[int, int, int, int], searc
     return float(cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED).max())
 
 
+def context_share(r_kp: np.ndarray, r_matched: np.ndarray, box: tuple[float, float, float, float]) -> float:
+    """Share of the reference's keypoints in a ring around ``box`` (full px, query frame) that are static
+    matches; the ring is as wide as the box's larger side, at least 16 px. No keypoint there: 0."""
+    e = max(16.0, box[2] - box[0], box[3] - box[1])
+    ring = _in_box(r_kp, (box[0] - e, box[1] - e, box[2] + e, box[3] + e)) & ~_in_box(r_kp, box)
+    n = int(ring.sum())
+    return float((ring & r_matched).sum()) / n if n else 0.0
+
+
 def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.ndarray, r_grey: np.ndarray,
            q_kp: np.ndarray, q_matched: np.ndarray, r_kp: np.ndarray, r_matched: np.ndarray,
            cell_evidence: np.ndarray | None, cell_scale: tuple[float, float]) -> list[Proposal]:
@@ -146,6 +164,9 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         fails, soft = [], []
         if p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]:
             fails.append(f"keypoints: {p.n_unmatched} unmatched, {p.n_matched} matched")
+        p.context = context_share(r_kp, r_matched, full)
+        if p.context < c["min_context"]:
+            fails.append(f"surroundings not seen by the reference ({p.context:.2f} matched)")
         if p.change < c["min_change"]:
             soft.append(f"mean change {p.change:.2f}")
         a, b = best_ncc(q_grey, r_grey, p.box, search), best_ncc(r_grey, q_grey, p.box, search)

@@ -270,6 +270,10 @@ class DiffPipeline:
         return Report("ok", regions=regions, delta=delta, backend=self.backend.name,
                       image_size=(query_img.shape[1], query_img.shape[0]))
 
+    def compare_traced(self, ref_img: Any, query_img: Any, ref_feats: Any, query_feats: Any, delta: float,
+                       eps: float | None = None) -> Any:
+        return self.compare(ref_img, query_img, ref_feats, query_feats, delta, eps), None  # no keypoint trace
+
 
 def diff_pipeline(backend: str | None = None) -> DiffPipeline:
     """Picklable factory (spawn children import this module by name)."""

@@ -60,6 +60,9 @@ class DiffDetector:
         return Report(status="ok", regions=regions, delta=float(delta or 0), backend="diff", image_size=(w, h),
                       timings_ms={"diff": 1.0})
 
+    def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None):
+        return self.compare(ref_image, query_image, ref_feats, query_feats, delta), None  # no keypoint trace
+
 
 def test_reference_selection_picks_nearest_admissible_and_refuses_beyond_limits() -> None:
     def cam(x: float, yaw_deg: float = 0.0) -> Pose:

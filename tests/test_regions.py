@@ -9,7 +9,7 @@ import pytest
 
 from detector.features import Features, Matches
 from detector.pipeline import Pipeline
-from detector.regions import DEFAULT_CONF, best_ncc, propose, suppress
+from detector.regions import DEFAULT_CONF, Proposal, best_ncc, context_share, propose, suppress, verify
 from detector.registration import register, static_matches
 from fleet.conf import ConfigError
 
@@ -76,6 +76,36 @@ def test_two_objects_joined_by_background_change_are_two_proposals():
     assert len(props) == 2
     centres = sorted((p.box[0] + p.box[2]) / 2 for p in props)
     assert abs(centres[0] - 100) < 15 and abs(centres[1] - 160) < 15
+
+
+def test_a_change_whose_surroundings_the_reference_does_not_see_is_not_reported():
+    """Content the reference never saw (beyond its view, behind a foreground edge) looks like an added
+    object to every other cue; the reference's own keypoints around it, unmatched, tell it apart."""
+    rng = np.random.default_rng(3)
+    r_kp = rng.uniform(0, 640, (600, 2)).astype(np.float32) * [1, 0.75]
+    box = (300.0, 200.0, 360.0, 260.0)
+    x, y = r_kp[:, 0], r_kp[:, 1]
+    around = (x > 240) & (x < 420) & (y > 140) & (y < 320)
+    seen = np.ones(len(r_kp), bool)
+    unseen = ~around
+    assert context_share(r_kp, seen, box) == 1.0 and context_share(r_kp, unseen, box) == 0.0
+    assert context_share(r_kp[:0], seen[:0], box) == 0.0  # no reference keypoint there: nothing says it was seen
+
+    scale = 0.5
+    q = np.full((240, 320), 100, np.float32)
+    q[100:130, 150:180] = rng.uniform(0, 255, (30, 30))  # a textured new object on a flat surface
+    r = np.full((240, 320), 100, np.float32)
+    q_kp = np.c_[rng.uniform(302, 358, 30), rng.uniform(202, 258, 30)].astype(np.float32)
+    mask = np.zeros((240, 320), bool)
+    mask[100:130, 150:180] = True
+
+    def one(r_matched):
+        p = Proposal(mask, (150, 100, 180, 130), 0.9)
+        verify([p], dict(DEFAULT_CONF), scale, q, r, q_kp, np.zeros(30, bool), r_kp, r_matched, None, (1, 1))
+        return p
+
+    assert one(seen).why == ""
+    assert "surroundings not seen" in one(unseen).why
 
 
 def test_suppress_keeps_the_most_changed_of_overlapping_regions():

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from detector.compare import confirm, confirmed
+from detector.compare import confirm, confirmed, content_present
 from detector.ownership import Camera, Item, Ownership, rendezvous_owner
 from detector.poses import PoseBuffer
 from detector.publish import ServiceStats
@@ -150,7 +150,7 @@ def test_confirmation_takes_the_first_reference_that_compares():
     calls = []
 
     def run(name, rep):
-        return name, lambda: calls.append(name) or rep
+        return name, lambda: calls.append(name) or (None if rep is None else (rep, None))
 
     out, by = confirm(first, [run("blurred", cannot_compare("too few matches")), run("unreadable", None),
                               run("good", ok), run("never", ok)], 0.1)
@@ -164,6 +164,26 @@ def test_a_region_the_other_reference_cannot_see_stands():
     overlap = [(0, 0), (100, 0), (100, 100), (0, 100)]  # the second view covers only the top-left corner
     assert confirmed(first, [], 0.1, overlap) == [first[1]]  # refuted inside its view, unseen outside
     assert confirmed(first, [region((2, 2, 12, 12))], 0.1, overlap) == first
+
+
+def test_a_region_stands_unless_the_other_reference_holds_its_content():
+    """Refutation needs positive evidence: the second reference must see the place *and* hold what the query
+    shows there (its keypoints matched); a second comparison that merely proposed nothing there refutes
+    nothing."""
+    from fleet.report import Report
+
+    first = Report(status="ok", regions=[region((0, 0, 40, 40)), region((100, 100, 140, 140))])
+    kp = np.array([[10 + 3 * i, 10 + 2 * i] for i in range(8)] + [[110 + 3 * i, 110 + 2 * i] for i in range(8)],
+                  np.float32)
+    matched = np.array([True] * 8 + [False] * 8)  # the first box's content is in the second reference
+    second = Report(status="ok", regions=[])
+    out, by = confirm(first, [("other", lambda: (second, matched))], 0.1, kp)
+    assert by == "other" and out.regions == first.regions[1:]
+    # without the evidence (a pipeline that gives no trace), every seen region needs a confirming region
+    assert confirm(first, [("other", lambda: (second, None))], 0.1, kp)[0].regions == []
+    # a box with too few keypoints to tell is refutable as before
+    few = np.array([[10, 10], [20, 20]], np.float32)
+    assert confirmed(first.regions, [], 0.1, (), content_present(first.regions, few, np.array([False, False]))) == []
 
 
 def test_problems_are_counted_every_time_and_logged_rarely(caplog):
