@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 
 from detector.calibrate import calibrate, dbscan_eps
-from detector.pipeline import Pipeline, _dbscan
+from detector.homography import dbscan as _dbscan
+from detector.pipeline import Pipeline
 
 
 def main() -> None:

@@ -79,7 +79,7 @@ class Calibration(msgspec.Struct):
     pair_rule: str = ""  # how the pairs were chosen (e.g. "sideways/yaw by pose", "consecutive frames")
     pairs: list[str] = []  # the usable pairs (the curve's), "ref → query" names
     eps: float | None = None  # DBSCAN eps for this camera, px (None in version-1 files: the pipeline then
-    # takes the reference frame's k-distance knee, ``Pipeline._cluster_regions``)
+    # takes the reference frame's k-distance knee, ``HomographyMethod._cluster_regions``)
     eps_per_image: list[float] = []  # the per-image k-distance knees eps averages
     eps_min_pts: int = 5  # k of the k-distance (DBSCAN minPts)
     eps_fallback: str = ""  # why eps is EPS_FALLBACK_PX (empty when calibrated)

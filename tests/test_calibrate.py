@@ -209,7 +209,8 @@ def test_calibrated_eps_gives_no_cluster_on_a_change_free_sim_pair():
     simulated pair (a query run at the reference's poses, nothing changed) then has no DBSCAN cluster,
     where the per-frame knee of the query's own unmatched points finds some on the same pair."""
     from agents.sim import make_site
-    from detector.pipeline import Pipeline, _dbscan
+    from detector.homography import dbscan as _dbscan
+    from detector.pipeline import Pipeline
     from fleet.geometry import CameraModel
 
     cam = CameraModel(width=320, height=240, fx=250.0, fy=250.0, cx=160.0, cy=120.0)
