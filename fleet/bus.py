@@ -25,11 +25,14 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from collections.abc import Iterator, Sequence
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from fleet.conf import ConfigError
-from fleet.config import BusConf
+from fleet.config import BusConf, UsrPwdConf
+from fleet.roles import HUB
 
 if TYPE_CHECKING:
     import zenoh
@@ -43,12 +46,14 @@ class BusError(ConfigError):
 
 
 def zenoh_config(bus: BusConf, *, mode: str | None = None, listen: Sequence[str] | None = None,
-                 connect: Sequence[str] | None = None) -> zenoh.Config:
+                 connect: Sequence[str] | None = None, access_control: dict[str, Any] | None = None) -> zenoh.Config:
     """A ``zenoh.Config`` from the ``[bus]`` section, with per-process overrides of mode and endpoints.
 
     A peer with nothing to listen on reaches a router but exchanges nothing, so peers without an explicit
     ``listen`` get ``tcp/127.0.0.1:0``. A router listening on a ``:0`` port gets a read-only admin space:
-    Zenoh reports the port the system chose only there (``bound_endpoints``).
+    Zenoh reports the port the system chose only there (``bound_endpoints``). ``access_control`` (a router's:
+    ``fleet.roles.access_control``) goes in as it is. TLS files and credentials are those of
+    ``bus.identity`` (``security_config``).
     """
     import zenoh
 
@@ -67,20 +72,94 @@ def zenoh_config(bus: BusConf, *, mode: str | None = None, listen: Sequence[str]
     if mode == "router" and any(_ephemeral(e) for e in listen):
         c.insert_json5("adminspace/enabled", "true")
         c.insert_json5("adminspace/permissions", json.dumps({"read": True, "write": False}))
-    if bus.tls is not None:
-        tls = {k: v for k, v in {
-            "root_ca_certificate": bus.tls.root_ca_certificate,
-            "listen_certificate": bus.tls.listen_certificate,
-            "listen_private_key": bus.tls.listen_private_key,
-            "connect_certificate": bus.tls.connect_certificate,
-            "connect_private_key": bus.tls.connect_private_key,
-        }.items() if v}
-        if bus.tls.enable_mtls:
-            tls["enable_mtls"] = True
-        c.insert_json5("transport/link/tls", json.dumps(tls))
-    if bus.user and bus.password:
-        c.insert_json5("transport/auth/usrpwd", json.dumps({"user": bus.user, "password": bus.password}))
+    for key, value in security_config(bus, router=mode == "router" and not connect, endpoints=listen + connect).items():
+        c.insert_json5(key, json.dumps(value))
+    if access_control is not None:
+        c.insert_json5("access_control", json.dumps(access_control))
     return c
+
+
+def security_config(bus: BusConf, *, router: bool, endpoints: Sequence[str] = ()) -> dict[str, Any]:
+    """The TLS and usrpwd sections (Zenoh config paths → values) for ``bus.identity``, or for the hub's
+    router (``router``). Why each rule (all measured with eclipse-zenoh 1.10, see docs/security.md):
+
+    - a folder ``[bus.tls] certificates`` gives every identity its own ``<identity>.pem/.key`` (the
+      router: ``hub``), so the router's ACL can tell members apart by certificate common name; explicit
+      ``*_certificate`` settings win (a host with one certificate);
+    - Zenoh's router authenticates users only from a ``dictionary_file``: given a ``user``/``password``
+      pair instead it refuses every client, its own fleet's included (issue 11). So the router gets the
+      ``credentials_file`` as its dictionary, and a member its identity as user with the password from
+      ``password_env`` or from its line of that file.
+    """
+    out: dict[str, Any] = {}
+    who = HUB if router else bus.identity
+    tls = bus.tls
+    if tls is not None:
+        if tls.enable_mtls:
+            plain = [e for e in endpoints if not e.startswith("tls/")]
+            if plain:
+                raise BusError(f"bus.tls.enable_mtls is on but {plain} is not a tls/ endpoint: a client would "
+                               "join there without a certificate")
+        files = {k: getattr(tls, k) for k in ("root_ca_certificate", "listen_certificate", "listen_private_key",
+                                              "connect_certificate", "connect_private_key")}
+        if tls.certificates:
+            if not who:
+                raise BusError("bus.tls.certificates is set but this process has no bus identity (robot-<id>, "
+                               "detector-<id>, store, monitor) to pick its certificate by")
+            cert, key = identity_files(tls.certificates, who)
+            for side in ("listen", "connect"):
+                if files[f"{side}_certificate"] is None:
+                    files[f"{side}_certificate"], files[f"{side}_private_key"] = cert, key
+        t: dict[str, Any] = {k: v for k, v in files.items() if v}
+        if tls.enable_mtls:
+            t["enable_mtls"] = True
+        out["transport/link/tls"] = t
+    up = bus.usrpwd
+    if up is not None:
+        if router:
+            if up.credentials_file is None:
+                raise BusError("the hub's router needs bus.usrpwd.credentials_file (user:password lines): it "
+                               "accepts exactly the users listed there")
+            out["transport/auth/usrpwd"] = {"dictionary_file": up.credentials_file}
+        else:
+            if not who:
+                raise BusError("[bus.usrpwd] is set but this process has no bus identity to log in as")
+            out["transport/auth/usrpwd"] = {"user": who, "password": password_of(up, who)}
+    return out
+
+
+def identity_files(folder: str, identity: str) -> tuple[str, str]:
+    """``<folder>/<identity>.pem`` and ``.key``; a ``BusError`` naming the missing file and the command
+    that makes it (checked before joining: Zenoh's own error for a missing file names no setting)."""
+    cert, key = Path(folder) / f"{identity}.pem", Path(folder) / f"{identity}.key"
+    for p in (cert, key):
+        if not p.is_file():
+            raise BusError(f"bus.tls.certificates: no {p.name} for identity {identity!r} in {folder} "
+                           f"(`fleetwatch certs` makes one certificate per identity; `--add {identity}`)")
+    return str(cert), str(key)
+
+
+def password_of(up: UsrPwdConf, user: str) -> str:
+    """This member's password: ``$password_env`` if set, else its ``user:password`` line of the
+    credentials file. Errors name the variable or the file, never the secret."""
+    if up.password_env:
+        pw = os.environ.get(up.password_env)
+        if pw:
+            return pw
+        if up.credentials_file is None:
+            raise BusError(f"bus.usrpwd.password_env: the environment variable {up.password_env} is not set "
+                           f"(it holds the password of {user!r})")
+    path = up.credentials_file
+    assert path is not None  # validated: one of the two is set
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as e:
+        raise BusError(f"bus.usrpwd.credentials_file: cannot read {path} ({e.strerror})") from e
+    for line in lines:
+        name, sep, pw = line.partition(":")
+        if sep and name == user and pw:
+            return pw
+    raise BusError(f"bus.usrpwd.credentials_file: {path} has no 'user:password' line for {user!r}")
 
 
 def _ephemeral(endpoint: str) -> bool:
@@ -98,6 +177,9 @@ def member_config(bus: BusConf, *, connect: Sequence[str] | None = None,
                   listen: Sequence[str] | None = None) -> zenoh.Config:
     """How a fleet process joins the bus (the rules are in the module docstring)."""
     endpoints = join_endpoints(bus, connect)
+    if bus.acl.enabled and listen:
+        raise BusError(f"--listen {', '.join(listen)}: under [bus.acl] every member joins as a client of the "
+                       "router, so that every message passes its access control (a listening peer would not)")
     if bus.mode == "peer":
         return zenoh_config(bus, mode="peer", listen=list(listen or [EPHEMERAL]), connect=endpoints)
     if listen:
@@ -120,12 +202,15 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
 def join(bus: BusConf, *, connect: Sequence[str] | None = None,
          listen: Sequence[str] | None = None) -> zenoh.Session:
     """Join the bus as a fleet member; ``BusError`` (saying what to start) when that is not possible."""
+    conf = member_config(bus, connect=connect, listen=listen)
     try:
-        return open_session(member_config(bus, connect=connect, listen=listen))
+        return open_session(conf)
     except Exception as e:  # zenoh raises ZError, whose import path is not stable across releases
         where = ", ".join(join_endpoints(bus, connect)) or "(no endpoint configured)"
+        secured = bus.tls is not None or bus.usrpwd is not None
+        hint = (f" — or it refused {bus.identity or 'this member'}'s certificate or credentials" if secured else "")
         raise BusError(f"cannot join the bus at {where} ({e}); is the router running? "
-                       "`fleetwatch up` starts one") from e
+                       f"`fleetwatch up` starts one{hint}") from e
 
 
 @contextlib.contextmanager
@@ -140,12 +225,15 @@ def joined(bus: BusConf, session: zenoh.Session | None = None, *, connect: Seque
         yield s
 
 
-def open_router(bus: BusConf, *, listen: Sequence[str] | None = None) -> zenoh.Session:
+def open_router(bus: BusConf, *, listen: Sequence[str] | None = None,
+                access_control: dict[str, Any] | None = None) -> zenoh.Session:
     """Open a router-mode session listening at ``listen`` (default ``[bus] listen``); it connects nowhere:
-    ``[bus] connect`` is where the *members* join it. ``BusError`` when a port is taken."""
+    ``[bus] connect`` is where the *members* join it. ``access_control``: the roles it enforces
+    (``fleet.roles.access_control``). ``BusError`` when a port is taken."""
     endpoints = list(bus.listen if listen is None else listen)
+    conf = zenoh_config(bus, mode="router", listen=endpoints, connect=[], access_control=access_control)
     try:
-        return open_session(zenoh_config(bus, mode="router", listen=endpoints, connect=[]))
+        return open_session(conf)
     except Exception as e:  # ZError: see ``join``
         raise BusError(f"cannot listen at {', '.join(endpoints) or '(nothing)'} ({e}); is another router "
                        "running there? choose another [bus] listen endpoint") from e

@@ -8,6 +8,7 @@ checked by the component's own ``default_conf`` merge, which lists the valid key
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -41,6 +42,27 @@ class TlsConf(msgspec.Struct, forbid_unknown_fields=True):
     connect_certificate: str | None = None
     connect_private_key: str | None = None
     enable_mtls: bool = False
+    # a folder of ``<identity>.pem`` / ``<identity>.key`` (``fleetwatch certs``): each process presents the
+    # certificate of its identity (``fleet.roles``), the hub's router ``hub.pem``; the explicit
+    # ``*_certificate`` / ``*_private_key`` above take precedence (a host with one certificate)
+    certificates: str | None = None
+
+
+class UsrPwdConf(msgspec.Struct, forbid_unknown_fields=True):
+    """User/password authentication: the user is the process's identity (``fleet.roles``); the secret is
+    never in fleet.toml but in a file of ``user:password`` lines (what the hub's router accepts, and where
+    a member looks up its own password) or in an environment variable named here (a member's own)."""
+
+    credentials_file: str | None = None
+    password_env: str | None = None
+
+
+class AclConf(msgspec.Struct, forbid_unknown_fields=True):
+    """Roles on the bus, enforced by the hub's router (``fleet.roles.access_control``)."""
+
+    enabled: bool = False
+    # detector ids with a detector role (identities detector-<id>)
+    detectors: list[str] = field(default_factory=lambda: ["d1"])
 
 
 class BusConf(msgspec.Struct, forbid_unknown_fields=True):
@@ -49,8 +71,9 @@ class BusConf(msgspec.Struct, forbid_unknown_fields=True):
     connect: list[str] = []
     multicast_scouting: bool = False
     tls: TlsConf | None = None
-    user: str | None = None  # usrpwd authentication
-    password: str | None = None
+    usrpwd: UsrPwdConf | None = None
+    acl: AclConf = field(default_factory=AclConf)
+    identity: str = ""  # who this process is on the bus: set per process by fleetwatch (fleet.roles), not in TOML
 
 
 class StoreConf(msgspec.Struct, forbid_unknown_fields=True):
@@ -153,7 +176,78 @@ def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
     for r in cfg.detector.robots:
         if r not in seen:
             raise ConfigError(f"{source}: detector.robots names {r!r}, which is not among robots {sorted(seen)}")
-    return cfg
+    return msgspec.structs.replace(cfg, bus=_validate_bus(cfg.bus, source, Path(cfg.base_dir)))
+
+
+_ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def _file(base: Path, value: str | None, key: str, source: str, *, folder: bool = False) -> str | None:
+    """A path of the [bus] section resolved against fleet.toml's folder; it must exist now (a missing
+    certificate is a configuration error at start-up, not a TLS failure minutes later)."""
+    if value is None:
+        return None
+    p = Path(value) if Path(value).is_absolute() else base / value
+    if not (p.is_dir() if folder else p.is_file()):
+        raise ConfigError(f"{source}: {key} = {value!r}: no such {'folder' if folder else 'file'} ({p})")
+    return str(p)
+
+
+def _validate_bus(b: BusConf, source: str, base: Path) -> BusConf:
+    """The security settings of ``[bus]``: files exist, TLS is on the endpoints it protects, the ACL can
+    tell members apart, and no secret sits in fleet.toml."""
+    tls, up = b.tls, b.usrpwd
+    if tls is not None:
+        tls = msgspec.structs.replace(tls, **{
+            k: _file(base, getattr(tls, k), f"bus.tls.{k}", source)
+            for k in ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+                      "connect_private_key")},
+            certificates=_file(base, tls.certificates, "bus.tls.certificates", source, folder=True))
+        for cert, key in (("listen_certificate", "listen_private_key"), ("connect_certificate", "connect_private_key")):
+            if (getattr(tls, cert) is None) != (getattr(tls, key) is None):
+                raise ConfigError(f"{source}: bus.tls.{cert} and bus.tls.{key} go together; only one is set")
+        if tls.enable_mtls and tls.root_ca_certificate is None:
+            raise ConfigError(f"{source}: bus.tls.enable_mtls = true needs bus.tls.root_ca_certificate (the CA "
+                              "that signed the members' certificates)")
+        if tls.enable_mtls:
+            plain = [e for e in [*b.listen, *b.connect] if not e.startswith("tls/")]
+            if plain:
+                raise ConfigError(f"{source}: bus.tls.enable_mtls = true but bus.listen/connect has non-TLS "
+                                  f"endpoints {plain}: a client would join there without a certificate; "
+                                  "use tls/HOST:PORT")
+    if up is not None:
+        if up.password_env is not None and not _ENV_NAME.match(up.password_env):
+            raise ConfigError(f"{source}: bus.usrpwd.password_env must name an environment variable "
+                              "(letters, digits, '_'), never hold the password itself")
+        if up.credentials_file is None and up.password_env is None:
+            raise ConfigError(f"{source}: [bus.usrpwd] needs credentials_file (user:password lines) or "
+                              "password_env (the variable holding this process's password)")
+        up = msgspec.structs.replace(up, credentials_file=_file(base, up.credentials_file,
+                                                                "bus.usrpwd.credentials_file", source))
+    if b.acl.enabled:
+        if b.mode == "peer":
+            raise ConfigError(f"{source}: bus.acl.enabled needs bus.mode = \"router\" or \"client\": peers "
+                              "exchange data directly, past the router that enforces the roles")
+        if not (tls is not None and tls.enable_mtls) and up is None:
+            raise ConfigError(f"{source}: bus.acl.enabled needs a way to tell members apart: "
+                              "bus.tls.enable_mtls = true (certificate common names) or [bus.usrpwd] (usernames)")
+        if not b.acl.detectors:
+            raise ConfigError(f"{source}: bus.acl.detectors is empty; expected the ids of the detectors "
+                              "allowed on the bus (e.g. [\"d1\"])")
+        for i, d in enumerate(b.acl.detectors):
+            keys.check_chunk(d, f"{source}: bus.acl.detectors[{i}]")
+        if len(set(b.acl.detectors)) != len(b.acl.detectors):
+            raise ConfigError(f"{source}: bus.acl.detectors {b.acl.detectors} names a detector twice")
+    return msgspec.structs.replace(b, tls=tls, usrpwd=up)
+
+
+_NOT_IN_TOML = {
+    "password": "a password in fleet.toml is refused: put user:password lines in the file named by "
+                "bus.usrpwd.credentials_file, or name an environment variable in bus.usrpwd.password_env",
+    "user": "the bus user is each process's identity (robot-<id>, detector-<id>, store, monitor); "
+            "configure [bus.usrpwd] instead",
+    "identity": "bus.identity is set by each fleetwatch command for its own process; remove it",
+}
 
 
 def loads(text: str, source: str = "<string>", base_dir: str = ".") -> FleetConfig:
@@ -162,6 +256,10 @@ def loads(text: str, source: str = "<string>", base_dir: str = ".") -> FleetConf
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{source}: not valid TOML: {e}") from e
     raw.setdefault("base_dir", base_dir)
+    bus_raw = raw.get("bus")
+    for k, why in _NOT_IN_TOML.items():
+        if isinstance(bus_raw, dict) and k in bus_raw:
+            raise ConfigError(f"{source}: bus.{k}: {why}")
     try:
         cfg = msgspec.convert(raw, FleetConfig)
     except msgspec.ValidationError as e:

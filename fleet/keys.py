@@ -76,6 +76,10 @@ def robot_all(site: str, robot_id: str) -> str:
     return f"{_base(site)}/{check_chunk(robot_id, 'robot_id')}/**"
 
 
+def robot_images(site: str, robot_id: str) -> str:
+    return f"{_base(site)}/{check_chunk(robot_id, 'robot_id')}/camera/*/image"
+
+
 def all_images(site: str) -> str:
     return f"{_base(site)}/*/camera/*/image"
 
