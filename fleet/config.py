@@ -135,7 +135,7 @@ class FleetConfig(msgspec.Struct, forbid_unknown_fields=True):
         return q if q.is_absolute() else Path(self.base_dir) / q
 
 
-def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
+def _validate(cfg: FleetConfig, source: str, check_files: bool = True) -> FleetConfig:
     keys.check_chunk(cfg.site, f"{source}: site")
     seen: set[str] = set()
     for i, r in enumerate(cfg.robots):
@@ -176,33 +176,35 @@ def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
     for r in cfg.detector.robots:
         if r not in seen:
             raise ConfigError(f"{source}: detector.robots names {r!r}, which is not among robots {sorted(seen)}")
-    return msgspec.structs.replace(cfg, bus=_validate_bus(cfg.bus, source, Path(cfg.base_dir)))
+    return msgspec.structs.replace(cfg, bus=_validate_bus(cfg.bus, source, Path(cfg.base_dir), check_files))
 
 
 _ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
-def _file(base: Path, value: str | None, key: str, source: str, *, folder: bool = False) -> str | None:
+def _file(base: Path, value: str | None, key: str, source: str, *, folder: bool = False,
+          check: bool = True) -> str | None:
     """A path of the [bus] section resolved against fleet.toml's folder; it must exist now (a missing
     certificate is a configuration error at start-up, not a TLS failure minutes later)."""
     if value is None:
         return None
     p = Path(value) if Path(value).is_absolute() else base / value
-    if not (p.is_dir() if folder else p.is_file()):
+    if check and not (p.is_dir() if folder else p.is_file()):
         raise ConfigError(f"{source}: {key} = {value!r}: no such {'folder' if folder else 'file'} ({p})")
     return str(p)
 
 
-def _validate_bus(b: BusConf, source: str, base: Path) -> BusConf:
+def _validate_bus(b: BusConf, source: str, base: Path, check_files: bool = True) -> BusConf:
     """The security settings of ``[bus]``: files exist, TLS is on the endpoints it protects, the ACL can
     tell members apart, and no secret sits in fleet.toml."""
     tls, up = b.tls, b.usrpwd
     if tls is not None:
         tls = msgspec.structs.replace(tls, **{
-            k: _file(base, getattr(tls, k), f"bus.tls.{k}", source)
+            k: _file(base, getattr(tls, k), f"bus.tls.{k}", source, check=check_files)
             for k in ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
                       "connect_private_key")},
-            certificates=_file(base, tls.certificates, "bus.tls.certificates", source, folder=True))
+            certificates=_file(base, tls.certificates, "bus.tls.certificates", source, folder=True,
+                               check=check_files))
         for cert, key in (("listen_certificate", "listen_private_key"), ("connect_certificate", "connect_private_key")):
             if (getattr(tls, cert) is None) != (getattr(tls, key) is None):
                 raise ConfigError(f"{source}: bus.tls.{cert} and bus.tls.{key} go together; only one is set")
@@ -223,7 +225,8 @@ def _validate_bus(b: BusConf, source: str, base: Path) -> BusConf:
             raise ConfigError(f"{source}: [bus.usrpwd] needs credentials_file (user:password lines) or "
                               "password_env (the variable holding this process's password)")
         up = msgspec.structs.replace(up, credentials_file=_file(base, up.credentials_file,
-                                                                "bus.usrpwd.credentials_file", source))
+                                                                "bus.usrpwd.credentials_file", source,
+                                                                check=check_files))
     if b.acl.enabled:
         if b.mode == "peer":
             raise ConfigError(f"{source}: bus.acl.enabled needs bus.mode = \"router\" or \"client\": peers "
@@ -250,7 +253,9 @@ _NOT_IN_TOML = {
 }
 
 
-def loads(text: str, source: str = "<string>", base_dir: str = ".") -> FleetConfig:
+def loads(text: str, source: str = "<string>", base_dir: str = ".", check_files: bool = True) -> FleetConfig:
+    """Parse and validate; ``check_files=False`` resolves the [bus] files without requiring them (for
+    ``fleetwatch certs``, which makes them)."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -264,14 +269,14 @@ def loads(text: str, source: str = "<string>", base_dir: str = ".") -> FleetConf
         cfg = msgspec.convert(raw, FleetConfig)
     except msgspec.ValidationError as e:
         raise ConfigError(f"{source}: {e}") from e
-    return _validate(cfg, source)
+    return _validate(cfg, source, check_files)
 
 
-def load(path: str | Path) -> FleetConfig:
+def load(path: str | Path, check_files: bool = True) -> FleetConfig:
     """Load and validate ``fleet.toml``; every error names the file and the offending key."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read config ({e.strerror})") from e
-    return loads(text, str(path), str(path.parent.resolve()))
+    return loads(text, str(path), str(path.parent.resolve()), check_files)

@@ -76,6 +76,11 @@ def robot_all(site: str, robot_id: str) -> str:
     return f"{_base(site)}/{check_chunk(robot_id, 'robot_id')}/**"
 
 
+def all_robots_all(site: str) -> str:
+    """Everything under every robot (and, as a wildcard, the ``store``/``detector`` chunks too)."""
+    return f"{_base(site)}/*/**"
+
+
 def robot_images(site: str, robot_id: str) -> str:
     return f"{_base(site)}/{check_chunk(robot_id, 'robot_id')}/camera/*/image"
 

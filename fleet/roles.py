@@ -90,7 +90,11 @@ def _rules(conf: FleetConfig) -> tuple[list[dict[str, Any]], dict[str, list[str]
         _rule("detector-members-data", "egress", ["liveliness_token"], [keys.all_detectors_alive(site)]),
         _rule("store-serve", "ingress", ["declare_queryable", "reply"], store_keys),
         _rule("store-queries", "egress", ["query"], store_keys),
-        *_reads("store-record", [frames, poses, anomalies, stats]),
+        # ``store record --robot R`` subscribes to ``P/R/**``: the declaration must be allowed as written
+        # (Zenoh checks the declared expression itself); what reaches the store is still only the data rule's
+        _rule("store-record-sub", "ingress", ["declare_subscriber"], [frames, poses, anomalies, stats,
+                                                                      keys.all_robots_all(site)]),
+        _rule("store-record-data", "egress", ["put"], [frames, poses, anomalies, stats]),
         *_reads("monitor-read", [anomalies, poses, stats]),
         _rule("monitor-alive-sub", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
               [keys.all_robots_alive(site)]),
@@ -151,3 +155,27 @@ def describe(conf: FleetConfig) -> str:
     _, grants = _rules(conf)
     roles = ", ".join(grants)
     return f"bus: {auth}; access control enforced by the router (default deny) for {len(grants)} identities: {roles}"
+
+
+def as_member(conf: FleetConfig, identity: str) -> FleetConfig:
+    """``conf`` for a process that joins the bus as ``identity`` (its certificate, its username)."""
+    import msgspec
+
+    check_identity(identity, "bus identity")
+    return msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, identity=identity))
+
+
+def check_files(conf: FleetConfig, members: list[str]) -> None:
+    """Every certificate and password the ``members`` (and the hub) will need, checked now: a missing one
+    is a ``ConfigError`` naming it before anything slow starts, not a join failure minutes later."""
+    from fleet import bus
+
+    tls, up = conf.bus.tls, conf.bus.usrpwd
+    for who in [HUB, *members]:
+        if tls is not None and tls.certificates:
+            bus.identity_files(tls.certificates, who)
+        if up is not None and who != HUB:
+            bus.password_of(up, who)
+    if up is not None and up.credentials_file is None:
+        raise ConfigError("bus.usrpwd.credentials_file is needed on the hub: its router accepts exactly the "
+                          "users listed there")

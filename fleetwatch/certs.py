@@ -27,7 +27,7 @@ import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from fleet import roles
+from fleet import config, roles
 from fleet.conf import ConfigError
 from fleet.config import FleetConfig
 from fleetwatch import args as common
@@ -117,8 +117,9 @@ def make_all(conf: FleetConfig, out: Path, *, hosts: Sequence[str] = (), extra: 
             p.unlink()
         for p in out.glob("*.key"):
             p.unlink()
+    new_ca = not (out / "ca.pem").is_file()
     ca = make_ca(out, f"fleetwatch CA {conf.site}")
-    written = []
+    written = [ca[0]] if new_ca else []
     wanted = [(roles.HUB, hub_hosts(conf, hosts))] + [(i, []) for i in [*roles.identities(conf), *extra]]
     for identity, names in wanted:
         if (out / f"{identity}.pem").is_file() and (out / f"{identity}.key").is_file():
@@ -139,7 +140,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = common.load_config(args)
+    conf = config.load(args.config, check_files=False)  # the certificates it names are what we make
     tls = conf.bus.tls
     out = Path(args.out) if args.out else Path(tls.certificates) if tls and tls.certificates else conf.path("certs")
     for identity in args.add:

@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ros2-out": ("fleetwatch.commands.ros2_out", "publish anomaly reports as ROS 2 topics (rmw_zenoh, vision_msgs)"),
     "bag": ("fleetwatch.commands.bag", "inspect a ROS 1 / ROS 2 bag: topics, and what fleetwatch reads from it"),
     "up": ("fleetwatch.up", "run the whole local fleet demo on this machine"),
+    "certs": ("fleetwatch.certs", "make a CA and one certificate per bus identity (mTLS roles)"),
     "monitor": ("fleetwatch.commands.monitor", "serve the anomaly monitor web page"),
 }
 

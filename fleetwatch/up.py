@@ -122,7 +122,7 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
     """Run the local fleet until ``stop_event``, ``duration`` seconds, or a child's death (→ 1)."""
     import importlib.util
 
-    from fleet import bus, keys
+    from fleet import bus, keys, roles
     from fleetwatch import procs
 
     if not conf.robots:
@@ -130,13 +130,25 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
     if detectors < 1:
         raise ConfigError(f"--detectors {detectors}: expected at least 1")
     conf = router_conf(conf)
+    dids = [f"d{i + 1}" for i in range(detectors)]
+    members = [roles.STORE, *(roles.detector(d) for d in dids), *([roles.MONITOR] if monitor else []),
+               *((roles.robot(r.robot_id) for r in conf.robots) if robots else [])]
+    acl = None
+    if conf.bus.acl.enabled:
+        unknown = [d for d in dids if d not in conf.bus.acl.detectors]
+        if unknown:
+            raise ConfigError(f"--detectors {detectors}: detector ids {unknown} are not in bus.acl.detectors "
+                              f"{conf.bus.acl.detectors}; the router would give them no role")
+        acl = roles.access_control(conf)
+    roles.check_files(conf, members)  # certificates and passwords: before the slow clean-run simulation
     stop_event = stop_event or threading.Event()
     runs = clean_runs(conf, sim_site, seed, clean_duration, out)
     # the router only listens: ``bus.connect`` is where the *clients* (children, other hosts) join it
-    with bus.open_router(conf.bus) as router:
+    with bus.open_router(conf.bus, access_control=acl) as router:
         if any(e.endswith(":0") for e in conf.bus.listen):  # the children join the port the system bound
             conf = router_conf(conf, bus.bound_endpoints(router))
         print(f"router listening on {', '.join(conf.bus.listen)} (site {conf.site!r})", file=out, flush=True)
+        print(roles.describe(conf), file=out, flush=True)
         printer = _Printer(out)
         sub = router.declare_subscriber(keys.all_anomalies(conf.site), printer)
         children: list[tuple[Any, Any]] = []
@@ -145,7 +157,8 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
             from store import serve
 
             ready = procs.SPAWN.Event()
-            children.append(procs.spawn(serve.main, conf, [str(p) for p in runs], name="store", ready_event=ready))
+            children.append(procs.spawn(serve.main, roles.as_member(conf, roles.STORE), [str(p) for p in runs],
+                                        name="store", ready_event=ready))
             print(f"store: loading the clean run, extracting reference features ({conf.detector.backend}) and "
                   "self-calibrating Δ — cached beside the run, so only the first start is slow …", file=out, flush=True)
             reason = _wait_ready(ready, children, stop_event, startup_timeout, "store")
@@ -154,11 +167,10 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
             if reason == "ready":
                 from detector import service
 
-                for i in range(detectors):  # several share the robots (rendezvous hashing, hand-over)
+                for did in dids:  # several share the robots (rendezvous hashing, hand-over)
                     ready = procs.SPAWN.Event()
-                    did = f"d{i + 1}"
-                    children.append(procs.spawn(service.main, conf, did, None, name=f"detector-{did}",
-                                                ready_event=ready))
+                    children.append(procs.spawn(service.main, roles.as_member(conf, roles.detector(did)), did, None,
+                                                name=f"detector-{did}", ready_event=ready))
                     reason = _wait_ready(ready, children, stop_event, startup_timeout, f"detector {did}")
                     if reason != "ready":
                         break
@@ -171,7 +183,8 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
 
                     ready = procs.SPAWN.Event()
                     url = procs.SPAWN.Queue(1)
-                    children.append(procs.spawn(server.main, conf, name="monitor", ready_event=ready, url_out=url))
+                    children.append(procs.spawn(server.main, roles.as_member(conf, roles.MONITOR), name="monitor",
+                                                ready_event=ready, url_out=url))
                     reason = _wait_ready(ready, children, stop_event, 60.0, "monitor")
                     if reason == "ready":
                         print(f"monitor: {url.get(timeout=5)}", file=out, flush=True)
@@ -185,7 +198,7 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
 
                 for i, r in enumerate(conf.robots):  # every other robot starts half-way round the loop
                     path = "main" if i % 2 == 0 else "second"
-                    children.append(procs.spawn(agent.main, conf, r.robot_id,
+                    children.append(procs.spawn(agent.main, roles.as_member(conf, roles.robot(r.robot_id)), r.robot_id,
                                                 f"sim:{sim_site}:seed={seed}:kind=query:path={path}",
                                                 name=f"agent-{r.robot_id}", agent_conf={"loop": True},
                                                 opener=open_source))

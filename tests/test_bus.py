@@ -42,15 +42,32 @@ def test_member_config_in_every_mode(conf, overrides, mode, connect, listen):
         assert cfg(c, "listen/endpoints") == listen
 
 
-def test_tls_and_credentials_reach_every_member():
-    from fleet.config import TlsConf
+def test_tls_and_credentials_reach_every_member(tmp_path, monkeypatch):
+    """Each member presents its own identity's certificate and user; the router gets the credentials file
+    as its dictionary (a router given a user/password pair refuses everyone: issue 11)."""
+    from fleet.config import TlsConf, UsrPwdConf
 
-    conf = BusConf(mode="router", listen=["tls/127.0.0.1:7447"], tls=TlsConf(root_ca_certificate="ca.pem"),
-                   user="u", password="p")
+    for name in ("store.pem", "store.key", "hub.pem", "hub.key"):
+        (tmp_path / name).write_text("x")
+    creds = tmp_path / "users"
+    creds.write_text("store:s3cret\nrobot-r1:other\n")
+    conf = BusConf(mode="router", listen=["tls/127.0.0.1:7447"], identity="store",
+                   tls=TlsConf(root_ca_certificate="ca.pem", certificates=str(tmp_path), enable_mtls=True),
+                   usrpwd=UsrPwdConf(credentials_file=str(creds)))
     c = bus.member_config(conf)
-    assert cfg(c, "transport/link/tls")["root_ca_certificate"] == "ca.pem"
+    tls = cfg(c, "transport/link/tls")
+    assert tls["root_ca_certificate"] == "ca.pem" and tls["enable_mtls"] is True
+    assert tls["connect_certificate"] == str(tmp_path / "store.pem")
+    assert tls["connect_private_key"] == str(tmp_path / "store.key")
     auth = cfg(c, "transport/auth/usrpwd")
-    assert (auth["user"], auth["password"]) == ("u", "p")
+    assert (auth["user"], auth["password"]) == ("store", "s3cret")
+    monkeypatch.setenv("FW_PW", "from-env")
+    env_conf = BusConf(mode="router", listen=["tcp/127.0.0.1:7447"], identity="robot-r9",
+                       usrpwd=UsrPwdConf(password_env="FW_PW"))
+    assert cfg(bus.member_config(env_conf), "transport/auth/usrpwd")["password"] == "from-env"
+    router = bus.zenoh_config(conf, mode="router", connect=[])
+    assert cfg(router, "transport/auth/usrpwd") == {"dictionary_file": str(creds)}
+    assert cfg(router, "transport/link/tls")["listen_certificate"] == str(tmp_path / "hub.pem")
 
 
 def test_joining_where_nobody_listens_says_what_to_start(dead_endpoint):

@@ -8,6 +8,7 @@ import argparse
 import sys
 
 from agents import agent
+from fleet import roles
 from fleet.bus import BusError
 from fleet.source import SourceError
 from fleetwatch import args as common
@@ -34,7 +35,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = common.load_config(args)
+    conf = roles.as_member(common.load_config(args), roles.robot(args.robot))
     source, ros_options = args.source, common.ros_options(args)
     if ros_options and not source.startswith(("rosbag:", "ros2:")):
         print(f"fleetwatch agent: --{next(iter(ros_options)).replace('_', '-')} applies to rosbag: and ros2: "

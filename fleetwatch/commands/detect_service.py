@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from detector import service
+from fleet import roles
 from fleet.conf import ConfigError
 from fleetwatch import args as common
 from fleetwatch.procs import stop_on_signals
@@ -19,7 +20,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = common.load_config(args)
+    conf = roles.as_member(common.load_config(args), roles.detector(args.id))
     robots = [r.strip() for r in args.robots.split(",") if r.strip()]
     if args.robots and not robots:
         raise ConfigError(f"--robots {args.robots!r} names no robot")

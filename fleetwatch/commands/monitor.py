@@ -8,6 +8,7 @@ from pathlib import Path
 
 import msgspec
 
+from fleet import roles
 from fleet.conf import ConfigError
 from fleetwatch import args as common
 from fleetwatch.procs import stop_on_signals
@@ -23,7 +24,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = common.load_config(args)
+    conf = roles.as_member(common.load_config(args), roles.MONITOR)
     m = conf.monitor
     if args.port is not None and not 0 <= args.port < 65536:
         raise ConfigError(f"--port {args.port}; expected 1..65535 (0: any free port)")

@@ -10,6 +10,7 @@ import logging
 import sys
 from pathlib import Path
 
+from fleet import roles
 from fleet.bus import BusError
 from fleet.ros import is_bag
 from fleet.source import SourceError
@@ -55,6 +56,7 @@ def _run_bag(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     robot_id = replay_robot(conf, args.file, args.as_robot)
+    conf = roles.as_member(conf, roles.robot(robot_id))  # a bag replays as its one robot
     try:
         with stop_on_signals() as stop:
             counts = replay_bag(conf, args.file, robot_id, rate=args.rate, loop=args.loop,
@@ -86,6 +88,10 @@ def run(args: argparse.Namespace) -> int:
     if not any(kind != "camera_info" for kind, _, _ in channels):
         print(f"fleetwatch replay: {args.file} holds no frames, poses or reports", file=sys.stderr)
         return 2
+    # on the bus the replay is the robot it publishes as (under [bus.acl], one robot per replay)
+    robots = {args.as_robot} if args.as_robot else set(args.robot or []) or {r for k, r, _ in channels
+                                                                             if k != "camera_info"}
+    conf = roles.as_member(conf, roles.robot(next(iter(robots))) if len(robots) == 1 else "replay")
     try:
         with stop_on_signals() as stop, common.join(conf, args) as session:
             n = replay.replay(session, args.file, conf.site, args.rate, args.as_robot, args.loop, stop, args.robot,

@@ -6,7 +6,7 @@ import argparse
 import logging
 import sys
 
-from fleet import ros
+from fleet import roles, ros
 from fleet.bus import BusError
 from fleetwatch import args as common
 from fleetwatch.procs import stop_on_signals
@@ -22,7 +22,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    conf = common.load_config(args)
+    conf = roles.as_member(common.load_config(args), roles.MONITOR)  # reads reports like the monitor
     try:
         with stop_on_signals() as stop:
             n = ros2_out.main(conf, stop, domain=args.domain, namespace=args.namespace, **common.bus_overrides(args))

@@ -13,6 +13,7 @@ import argparse
 import logging
 import sys
 
+from fleet import roles
 from fleet.bus import BusError
 from fleet.source import SourceError
 from fleetwatch import args as common
@@ -31,7 +32,7 @@ def _configure_record(p: argparse.ArgumentParser) -> None:
 
 
 def _run_record(args: argparse.Namespace) -> int:
-    conf = common.load_config(args)
+    conf = roles.as_member(common.load_config(args), roles.STORE)  # the store's role records
     conf.robot(args.robot)  # a ConfigError before anything is opened
     try:
         with stop_on_signals() as stop:
@@ -136,7 +137,7 @@ def _configure_serve(p: argparse.ArgumentParser) -> None:
 
 
 def _run_serve(args: argparse.Namespace) -> int:
-    conf = common.load_config(args)
+    conf = roles.as_member(common.load_config(args), roles.STORE)
     try:
         with stop_on_signals() as stop:
             return serve.main(conf, args.run or None, stop, serve_conf={"eager": not args.lazy},
