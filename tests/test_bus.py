@@ -66,7 +66,8 @@ def test_tls_and_credentials_reach_every_member(tmp_path, monkeypatch):
                        usrpwd=UsrPwdConf(password_env="FW_PW"))
     assert cfg(bus.member_config(env_conf), "transport/auth/usrpwd")["password"] == "from-env"
     router = bus.zenoh_config(conf, mode="router", connect=[])
-    assert cfg(router, "transport/auth/usrpwd") == {"dictionary_file": str(creds)}
+    assert cfg(router, "transport/auth/usrpwd")["dictionary_file"] == str(creds)
+    assert cfg(router, "transport/auth/usrpwd")["user"] is None  # no pair: it made the router refuse all
     assert cfg(router, "transport/link/tls")["listen_certificate"] == str(tmp_path / "hub.pem")
 
 
