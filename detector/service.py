@@ -39,7 +39,7 @@ from detector.compare import FrameComparison, PipelineLike, StoreClient
 from detector.ownership import Camera, Item, Ownership, assign, rendezvous_owner
 from detector.poses import PoseBuffer
 from detector.publish import ReportPublisher, RobotStats, ServiceStats
-from fleet import bus, keys, messages
+from fleet import bus, keys, messages, origin
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import FleetConfig
 from fleet.events import Event
@@ -176,8 +176,8 @@ class DetectorService:
 
     def on_report(self, sample: zenoh.Sample) -> None:
         """Follow every detector's reports: which frames were reported (for hand-over)."""
-        try:
-            rep = messages.decode(sample.payload.to_bytes(), messages.AnomalyReport)
+        try:  # a report filed under another robot's key must not mark that robot's frames reported
+            rep = origin.decode(str(sample.key_expr), sample.payload.to_bytes(), messages.AnomalyReport)
         except messages.MessageError:
             return
         self.ownership.mark_reported(rep.robot_id, rep.camera, rep.seq, rep.stamp)

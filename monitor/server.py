@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
+from fleet import origin
 from fleet.conf import ConfigError, merge_conf
 from monitor import incidents as inc_mod
 from monitor.db import ACTIONS, KINDS, STATES, Conflict, Database, NotFound
@@ -215,7 +216,7 @@ class Monitor:
         from fleet.messages import MessageError, PoseMsg, decode
 
         try:
-            msg = decode(payload, PoseMsg)
+            msg = origin.check(key, decode(payload, PoseMsg))  # a pose of r2 on r1's key is dropped
             p = msg.pose
             pose = {"x": float(p.position[0]), "y": float(p.position[1]), "z": float(p.position[2]),
                     "yaw": _yaw(p.orientation), "stamp": float(msg.stamp)}
@@ -242,7 +243,7 @@ class Monitor:
         from fleet.messages import Stats, decode
 
         try:
-            msg = decode(payload, Stats)
+            msg = origin.check(key, decode(payload, Stats))
         except Exception as e:  # noqa: BLE001
             self._malformed(key, "stats", e)
             return
@@ -313,7 +314,7 @@ class Monitor:
         from fleet.messages import AnomalyReport, MessageError, decode
 
         try:
-            msg = decode(payload, AnomalyReport)
+            msg = origin.check(key, decode(payload, AnomalyReport))
         except MessageError as e:
             self._malformed(key, "anomalies", e)
             return []
