@@ -1,0 +1,476 @@
+"""Only the fleet on the bus (issue 11): mTLS, user/password and the roles the hub's router enforces.
+
+Everything runs on loopback with real Zenoh routers and sessions (no mocks): the router is opened from a
+``fleet.toml`` exactly as ``fleetwatch up`` opens it (``fleet.roles.access_control``), on a port the
+system picks (read back from the router), and each member joins as its identity (``roles.as_member``)
+with certificates made by ``fleetwatch certs``'s own code.
+
+Absence is shown without fixed sleeps: the forger sends first and a legitimate message follows, round
+after round, until the legitimate one has arrived several times; a forged message that got through would
+have arrived in one of those rounds (over one link Zenoh keeps the order).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import shutil
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import diff_pipeline, fleet_toml, wait_until
+
+from fleet import bus, config, keys, messages, roles
+from fleet.conf import ConfigError
+from fleet.config import FleetConfig
+from fleet.geometry import Pose
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="`fleetwatch certs` needs openssl")
+
+SITE = "sec"
+ROBOTS = ["r1", "r2"]
+TLS = """
+[bus.tls]
+root_ca_certificate = "{pki}/ca.pem"
+enable_mtls = true
+certificates = "{certs}"
+"""
+ACL = """
+[bus.acl]
+enabled = true
+detectors = ["d1", "d2"]
+"""
+USRPWD = """
+[bus.usrpwd]
+credentials_file = "{creds}"
+{env}
+"""
+MONITOR = """
+[monitor]
+port = 0
+database = "monitor.sqlite"
+"""
+PASSWORDS = {"robot-r1": "pw-r1", "robot-r2": "pw-r2", "detector-d1": "pw-d1", "detector-d2": "pw-d2",
+             "store": "pw-store", "monitor": "pw-mon"}
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory) -> dict[str, Path]:
+    """Our CA with a certificate per identity (+ ``guest``: our CA, no role), and another CA's robot-r1."""
+    from fleetwatch import certs
+
+    root = tmp_path_factory.mktemp("pki")
+    ours, other = root / "ours", root / "other"
+    (root / "fleet.toml").write_text(fleet_toml("tls/127.0.0.1:7447", ROBOTS, site=SITE,
+                                                extra=ACL.replace("enabled = true", "enabled = false")))
+    conf = config.load(root / "fleet.toml", check_files=False)
+    made = certs.make_all(conf, ours, extra=["guest"])
+    assert {p.stem for p in made} == {"ca", "hub", "guest", *roles.identities(conf)}
+    ca = certs.make_ca(other, "another CA")
+    certs.make_leaf(other, "robot-r1", ca)
+    creds = root / "bus-users"
+    creds.write_text("".join(f"{u}:{p}\n" for u, p in PASSWORDS.items()))
+    return {"ours": ours, "other": other, "creds": creds}
+
+
+def write_conf(tmp_path: Path, pki: dict[str, Path], *, mtls: bool = True, acl: bool = True,
+               usrpwd: bool = False, env: str | None = None, certificates: Path | None = None) -> FleetConfig:
+    """A fleet.toml for this test (router at a port the system picks) and the config it loads into."""
+    extra = MONITOR
+    if mtls:
+        extra += TLS.format(pki=pki["ours"], certs=certificates or pki["ours"])
+    if acl:
+        extra += ACL
+    if usrpwd:
+        extra += USRPWD.format(creds=pki["creds"], env=f'password_env = "{env}"' if env else "")
+    endpoint = "tls/127.0.0.1:0" if mtls else "tcp/127.0.0.1:0"
+    p = tmp_path / "fleet.toml"
+    p.write_text(fleet_toml(endpoint, ROBOTS, site=SITE, size=(640, 480), extra=extra))
+    return config.load(p)
+
+
+@contextlib.contextmanager
+def hub(conf: FleetConfig) -> Iterator[FleetConfig]:
+    """The hub's router as ``fleetwatch up`` opens it; yields the config members join it with."""
+    from fleetwatch.up import router_conf
+
+    acl = roles.access_control(conf) if conf.bus.acl.enabled else None
+    with bus.open_router(conf.bus, access_control=acl) as router:
+        yield router_conf(conf, bus.bound_endpoints(router))
+
+
+def member(conf: FleetConfig, identity: str) -> Any:
+    return bus.join(roles.as_member(conf, identity).bus)
+
+
+def with_certificates(conf: FleetConfig, folder: Path) -> FleetConfig:
+    import msgspec
+
+    tls = msgspec.structs.replace(conf.bus.tls, certificates=str(folder))
+    return msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, tls=tls))
+
+
+class Heard:
+    """Raw samples on a key expression: (key, payload) in arrival order."""
+
+    def __init__(self, session: Any, key: str) -> None:
+        self.items: list[tuple[str, bytes]] = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(key, self._cb)
+
+    def _cb(self, sample: Any) -> None:
+        with self.lock:
+            self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def keys(self) -> list[str]:
+        with self.lock:
+            return [k for k, _ in self.items]
+
+    def count(self, key: str) -> int:
+        return self.keys().count(key)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def rounds(forge: Callable[[], None], legit: Callable[[], None], arrived: Callable[[], int], n: int = 3,
+           timeout: float = 10.0) -> None:
+    """Forge then send a legitimate message, every 50 ms, until the legitimate one arrived ``n`` times."""
+    end = time.monotonic() + timeout
+    while arrived() < n:
+        if time.monotonic() > end:
+            raise AssertionError(f"the legitimate message arrived {arrived()} times in {timeout} s (wanted {n})")
+        forge()
+        legit()
+        time.sleep(0.05)
+
+
+def put(session: Any, key: str, msg: Any) -> None:
+    import zenoh
+
+    session.put(key, messages.encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def pose(robot_id: str, seq: int = 0) -> messages.PoseMsg:
+    return messages.PoseMsg(robot_id, 100.0 + seq, seq, Pose((0.0, float(seq), 0.0), (0.0, 0.0, 0.0, 1.0)))
+
+
+def frame(robot_id: str) -> messages.Frame:
+    return messages.Frame(robot_id, "front", 100.0, 0, "jpeg", 640, 480, b"\xff\xd8 painted")
+
+
+def report(robot_id: str, seq: int = 0, claimed: str | None = None) -> messages.AnomalyReport:
+    """What a detector publishes for a frame with one added object in view (``claimed``: the payload's
+    robot id, when it lies about the key's)."""
+    import msgspec
+
+    from monitor import synthetic as syn
+
+    rep = syn.make_report(robot_id, "front", seq, time.time(), syn.base_pose(30.0, 0.0, 0.0), [syn.Box(33.0, 0.0)])
+    return msgspec.structs.replace(rep, robot_id=claimed) if claimed else rep
+
+
+# ------------------------------------------------------------------------------------------------ mTLS
+def test_mtls_lets_the_fleet_in_and_refuses_a_client_without_a_certificate(tmp_path, pki):
+    conf = write_conf(tmp_path, pki, acl=False)
+    with hub(conf) as c:
+        with member(c, "robot-r1") as s:  # the fleet's own certificate joins
+            assert s.info.routers_zid()
+        import msgspec
+
+        bare = msgspec.structs.replace(c.bus.tls, certificates=None)  # trusts the hub, shows no certificate
+        with pytest.raises(bus.BusError, match="cannot join the bus"):
+            bus.join(msgspec.structs.replace(c.bus, tls=bare, identity="robot-r1"))
+        plain = msgspec.structs.replace(c.bus, tls=None, listen=[c.bus.listen[0].replace("tls/", "tcp/")])
+        with pytest.raises(bus.BusError, match="cannot join the bus"):  # no TLS at all on the TLS port
+            bus.join(plain)
+
+
+def test_mtls_refuses_a_certificate_from_another_ca(tmp_path, pki):
+    conf = write_conf(tmp_path, pki, acl=False)
+    with hub(conf) as c:
+        with member(c, "robot-r1"):
+            pass
+        with pytest.raises(bus.BusError, match="cannot join the bus.*certificate or credentials"):
+            member(with_certificates(c, pki["other"]), "robot-r1")
+
+
+# ------------------------------------------------------------------------------------------------- ACL
+@pytest.mark.parametrize("auth", ["mtls", "usrpwd"])
+def test_a_robot_cannot_publish_as_another_robot(tmp_path, pki, auth):
+    conf = write_conf(tmp_path, pki, mtls=auth == "mtls", usrpwd=auth == "usrpwd")
+    with hub(conf) as c, member(c, "robot-r1") as r1, member(c, "detector-d1") as det:
+        frames, poses = Heard(det, keys.all_images(SITE)), Heard(det, keys.all_poses(SITE))
+        try:
+            mine = keys.pose(SITE, "r1")
+            rounds(lambda: (put(r1, keys.image(SITE, "r2", "front"), frame("r2")), put(r1, keys.pose(SITE, "r2"),
+                                                                                       pose("r2"))),
+                   lambda: put(r1, mine, pose("r1")), lambda: poses.count(mine))
+            assert frames.keys() == [] and set(poses.keys()) == {mine}
+            # its own frames do pass (the rule is per robot, not "robots cannot send frames")
+            rounds(lambda: None, lambda: put(r1, keys.image(SITE, "r1", "front"), frame("r1")),
+                   lambda: frames.count(keys.image(SITE, "r1", "front")), n=1)
+        finally:
+            frames.close()
+            poses.close()
+
+
+def test_a_monitor_certificate_cannot_publish_anomalies_or_stats(tmp_path, pki):
+    conf = write_conf(tmp_path, pki)
+    key = keys.anomalies(SITE, "r1", "front")
+    with hub(conf) as c, member(c, "monitor") as mon, member(c, "detector-d1") as det, member(c, "store") as st:
+        heard = Heard(st, keys.all_anomalies(SITE))  # the store's recorder hears every report
+        stats = Heard(st, keys.all_stats(SITE))
+        try:
+            forged = messages.encode(report("r1", seq=99))
+
+            def forge() -> None:
+                mon.put(key, forged)
+                mon.put(keys.stats(SITE, "r1"), b"fps 99")
+
+            rounds(forge, lambda: put(det, key, report("r1", seq=1)), lambda: heard.count(key))
+            assert all(messages.decode(p, messages.AnomalyReport).seq == 1 for _, p in heard.items)
+            assert stats.keys() == []
+        finally:
+            heard.close()
+            stats.close()
+
+
+def test_an_unknown_client_cannot_read_frames_or_query_the_store(tmp_path, pki):
+    conf = write_conf(tmp_path, pki)
+    ref = keys.store_reference(SITE)
+    with hub(conf) as c, member(c, "guest") as guest, member(c, "robot-r1") as r1, \
+            member(c, "detector-d1") as det, member(c, "store") as st:
+        queryable = st.declare_queryable(ref, lambda q: q.reply(q.key_expr, b"keyframes of the clean run"))
+        sniffed = Heard(guest, f"fleet/@v1/{SITE}/**")
+        frames = Heard(det, keys.all_images(SITE))
+        try:
+            image = keys.image(SITE, "r1", "front")
+            rounds(lambda: None, lambda: put(r1, image, frame("r1")), lambda: frames.count(image))
+            assert sniffed.keys() == []
+            # the detector's query is answered (so the store is there) and the guest's is not
+            answer = wait_until(lambda: [r.ok.payload.to_bytes() for r in det.get(ref + "?robot=r1", timeout=2)
+                                         if r.ok is not None], 10, "the store's reply to the detector")
+            assert answer == [b"keyframes of the clean run"]
+            assert list(guest.get(ref + "?robot=r1", timeout=1.0)) == []
+            assert list(guest.get(keys.store_calibration(SITE), timeout=0.5)) == []
+        finally:
+            sniffed.close()
+            frames.close()
+            queryable.undeclare()
+
+
+def _owner_stealing(members: set[str]) -> str:
+    """A detector id that, were its token believed, would take a robot from the present members."""
+    from detector.ownership import rendezvous_owner
+
+    for i in range(1000):
+        cand = f"x{i}"
+        if any(rendezvous_owner(r, sorted(members | {cand})) == cand for r in ROBOTS):
+            return cand
+    raise AssertionError("no stealing id found")
+
+
+def test_a_fake_detector_token_changes_no_ownership(tmp_path, pki):
+    from detector.ownership import rendezvous_owner
+    from detector.service import DetectorService
+
+    conf = write_conf(tmp_path, pki)
+    sc = {"store_wait_s": 0.2, "handover_s": 0.2, "stats_period_s": 0.5}
+    with hub(conf) as c, member(c, "detector-d1") as d1s, member(c, "robot-r1") as r1, \
+            member(c, "detector-d2") as d2s:
+        svc = DetectorService(roles.as_member(c, "detector-d1"), "d1", None, sc, diff_pipeline)
+        stop, ready = threading.Event(), threading.Event()
+        th = threading.Thread(target=svc.run, args=(d1s, stop, ready), daemon=True)
+        th.start()
+        tokens = []
+        poses = Heard(d1s, keys.pose(SITE, "r1"))
+        try:
+            assert ready.wait(20), "detector did not start"
+            wait_until(lambda: svc.ownership.owned_robots() == ROBOTS, 10, "d1 owning both robots")
+            thief = _owner_stealing({"d1"})
+            # a robot certificate announces a detector; the detector d2 announces another one than itself
+            tokens.append(r1.liveliness().declare_token(keys.detector_alive(SITE, thief)))
+            tokens.append(d2s.liveliness().declare_token(keys.detector_alive(SITE, _owner_stealing({"d1", "d2"}))))
+            # r1's later poses reach d1 after its token would have (one link, in order)
+            rounds(lambda: None, lambda: put(r1, keys.pose(SITE, "r1"), pose("r1")),
+                   lambda: poses.count(keys.pose(SITE, "r1")))
+            assert svc.ownership.members == {"d1"} and svc.ownership.owned_robots() == ROBOTS
+            # d2's own token, declared after its forged one on the same link, is believed
+            tokens.append(d2s.liveliness().declare_token(keys.detector_alive(SITE, "d2")))
+            wait_until(lambda: svc.ownership.members == {"d1", "d2"}, 10, "d2 joining d1's membership")
+            want = [r for r in ROBOTS if rendezvous_owner(r, ["d1", "d2"]) == "d1"]
+            wait_until(lambda: svc.ownership.owned_robots() == want, 10, "the hand-over to d2")
+        finally:
+            for t in tokens:
+                t.undeclare()
+            poses.close()
+            stop.set()
+            th.join(15)
+    assert not th.is_alive()
+
+
+def test_a_forged_report_never_reaches_the_monitor(tmp_path, pki):
+    """The real monitor (joined as ``monitor``): reports from a guest, a robot and the monitor's own role
+    are stopped by the router; a detector's report filed under another robot's key is stopped at ingest
+    (counted malformed); the detector's genuine report becomes the only incident."""
+    import json
+    import urllib.request
+
+    from monitor import server
+
+    conf = write_conf(tmp_path, pki)
+    key = keys.anomalies(SITE, "r1", "front")
+    with hub(conf) as c, member(c, "guest") as guest, member(c, "robot-r1") as r1, \
+            member(c, "detector-d1") as det:
+        stop, ready, url = threading.Event(), threading.Event(), queue.Queue()
+        th = threading.Thread(target=server.main, args=(roles.as_member(c, "monitor"), stop, ready),
+                              kwargs={"url_out": url}, daemon=True)
+        th.start()
+
+        def api(path: str) -> Any:
+            with urllib.request.urlopen(base + path, timeout=5) as r:
+                return json.loads(r.read())
+
+        try:
+            assert ready.wait(30), "monitor did not start"
+            base = url.get_nowait().rstrip("/")
+            forged = messages.encode(report("r1", seq=66))
+            mislabelled = report("r1", seq=77, claimed="r2")  # passes the ACL (a detector may report anomalies)
+
+            def forge() -> None:
+                guest.put(key, forged)
+                r1.put(key, forged)
+                put(det, key, mislabelled)
+
+            def genuine_ingested() -> int:
+                return api("/api/status")["counters"]["reports"]
+
+            rounds(forge, lambda: put(det, key, report("r1", seq=1)), genuine_ingested, n=1)
+            incidents = api("/api/incidents")["incidents"]
+            assert [i["robots"] for i in incidents] == [["r1"]]
+            counters = api("/api/status")["counters"]
+            assert counters["reports"] == 1 and counters["malformed"] >= 1
+            sightings = api(f"/api/incidents/{incidents[0]['id']}")["sightings"]
+            assert {s["seq"] for s in sightings} == {1}
+        finally:
+            stop.set()
+            th.join(15)
+    assert not th.is_alive()
+
+
+# --------------------------------------------------------------------------------------------- usrpwd
+def test_usrpwd_lets_the_fleets_own_clients_in_and_refuses_a_wrong_password(tmp_path, pki, monkeypatch):
+    import msgspec
+
+    conf = write_conf(tmp_path, pki, mtls=False, acl=False, usrpwd=True)
+    with hub(conf) as c:
+        # on the hub: every member's password from the credentials file
+        with member(c, "store") as st, member(c, "robot-r1") as r1:
+            heard = Heard(st, keys.all_poses(SITE))
+            try:
+                rounds(lambda: None, lambda: put(r1, keys.pose(SITE, "r1"), pose("r1")),
+                       lambda: heard.count(keys.pose(SITE, "r1")), n=1)
+            finally:
+                heard.close()
+        # on a robot's host: its own password from the environment variable fleet.toml names
+        env = msgspec.structs.replace(c.bus.usrpwd, credentials_file=None, password_env="FW_BUS_PASSWORD")
+        robot_host = msgspec.structs.replace(c.bus, usrpwd=env, identity="robot-r2")
+        monkeypatch.setenv("FW_BUS_PASSWORD", "pw-r2")
+        with bus.join(robot_host):
+            pass
+        monkeypatch.setenv("FW_BUS_PASSWORD", "not-the-password")
+        with pytest.raises(bus.BusError, match="cannot join the bus.*credentials"):
+            bus.join(robot_host)
+        with pytest.raises(bus.BusError, match="cannot join the bus"):  # a user the router does not know
+            bus.join(msgspec.structs.replace(robot_host, identity="robot-r9"))
+        with pytest.raises(bus.BusError, match="cannot join the bus"):  # no credentials at all
+            bus.join(msgspec.structs.replace(c.bus, usrpwd=None))
+
+
+def test_a_router_given_a_user_password_pair_refuses_its_own_clients():
+    """The failure of issue 11, measured (why ``fleet.bus`` gives the router a dictionary file instead)."""
+    import json
+    import socket
+
+    import zenoh
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+
+    def cfg(mode: str) -> zenoh.Config:
+        z = zenoh.Config()
+        z.insert_json5("mode", json.dumps(mode))
+        z.insert_json5("scouting/multicast/enabled", "false")
+        z.insert_json5(("listen" if mode == "router" else "connect") + "/endpoints", json.dumps([ep]))
+        z.insert_json5("transport/auth/usrpwd", json.dumps({"user": "u", "password": "p"}))
+        return z
+
+    with zenoh.open(cfg("router")), pytest.raises(Exception, match="Unable to connect"):
+        zenoh.open(cfg("client"))
+
+
+# -------------------------------------------------------------------------------- configuration, up
+def test_the_acl_gives_each_role_only_its_keys(tmp_path, pki):
+    acl = roles.access_control(write_conf(tmp_path, pki))
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert acl["default_permission"] == "deny"
+    assert all(len(r["flows"]) == 1 for r in rules.values())  # no kind is ever allowed both in and out
+    assert rules["robot-r1-publish"]["key_exprs"] == [f"fleet/@v1/{SITE}/r1/camera/*/image",
+                                                      f"fleet/@v1/{SITE}/r1/pose"]
+    policies = {p["subjects"][0]: p["rules"] for p in acl["policies"]}
+    ingress_puts = {who: [k for rid in granted for k in rules[rid]["key_exprs"]
+                          if rules[rid]["flows"] == ["ingress"] and "put" in rules[rid]["messages"]]
+                    for who, granted in policies.items()}
+    assert ingress_puts["monitor"] == [] and ingress_puts["store"] == []
+    assert ingress_puts["detector-d1"] == [keys.all_anomalies(SITE), keys.all_stats(SITE)]
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["robot-r2"] == {"id": "robot-r2", "cert_common_names": ["robot-r2"]}
+
+
+@pytest.mark.parametrize("extra, match", [
+    ('[bus]\npassword = "hunter2"\n', r"bus\.password: a password in fleet\.toml is refused"),
+    ('[bus.tls]\nroot_ca_certificate = "nowhere/ca.pem"\n',
+     r"bus\.tls\.root_ca_certificate = 'nowhere/ca\.pem': no such file"),
+    ('[bus.acl]\nenabled = true\n', r"bus\.acl\.enabled needs a way to tell members apart"),
+    ('[bus.usrpwd]\npassword_env = "hunter2!"\n', r"bus\.usrpwd\.password_env must name an environment variable"),
+    ('[bus.usrpwd]\n', r"\[bus\.usrpwd\] needs credentials_file .* or password_env"),
+    ('[bus.tls]\nroot_ca_certificate = "{ca}"\nenable_mtls = true\n', r"non-TLS endpoints \['tcp/127\.0\.0\.1:7447'\]"),
+])
+def test_security_settings_are_checked_with_the_key_named(tmp_path, pki, extra, match):
+    text = fleet_toml("tcp/127.0.0.1:7447", ROBOTS).replace("[store]", extra.format(ca=pki["ours"] / "ca.pem")
+                                                            + "\n[store]", 1)
+    if extra.startswith("[bus]\n"):
+        text = fleet_toml("tcp/127.0.0.1:7447", ROBOTS).replace('mode = "router"', 'mode = "router"\npassword = "x"')
+    with pytest.raises(ConfigError, match=match):
+        config.loads(text, "fleet.toml", str(tmp_path))
+
+
+def test_up_says_the_bus_is_open_by_default_and_names_the_roles_when_configured(tmp_path, pki):
+    open_conf = config.loads(fleet_toml("tcp/127.0.0.1:7447", ROBOTS), "fleet.toml", str(tmp_path))
+    assert roles.describe(open_conf).startswith("bus: OPEN — no authentication, no access control")
+    line = roles.describe(write_conf(tmp_path, pki))
+    assert line.startswith("bus: mTLS; access control enforced by the router (default deny)")
+    assert "robot-r1" in line and "detector-d2" in line and "monitor" in line
+
+
+def test_up_refuses_a_missing_certificate_before_anything_slow_starts(tmp_path, pki):
+    from fleetwatch import up
+
+    partial = tmp_path / "certs"
+    partial.mkdir()
+    for name in ("ca.pem", "hub.pem", "hub.key", "store.pem", "store.key"):
+        shutil.copy(pki["ours"] / name, partial / name)
+    conf = write_conf(tmp_path, pki, certificates=partial)
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match=r"no detector-d1\.pem for identity 'detector-d1'.*fleetwatch certs"):
+        up.main(conf, duration=1.0, out=open(tmp_path / "out.txt", "w"))
+    assert time.monotonic() - t0 < 2.0 and not (tmp_path / "runs").exists()  # no clean run simulated
+    with pytest.raises(ConfigError, match=r"--detectors 3: detector ids \['d3'\] are not in bus\.acl\.detectors"):
+        up.main(write_conf(tmp_path, pki), detectors=3)
