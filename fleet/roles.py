@@ -13,12 +13,17 @@ certificate common name (mTLS, ``fleetwatch certs``) and/or a username (``[bus.u
 key expression, message kind and flow; subjects; policies joining them), default **deny**. Ingress is what
 a member sends into the router, egress what the router sends out to it, so reading a key takes two rules:
 the subscriber declaration in, the data out — and no rule ever pairs a message kind with both flows, or a
-reader could also write. What each role may do (``P`` = ``fleet/@v1/{site}``):
+reader could also write. A publisher also needs the subscriber declarations *out* on its own keys
+(egress ``declare_subscriber``): a Zenoh 1.10 client publisher uses them to decide whether to send at all
+(writer-side filtering). Measured without that rule: a robot whose publishers existed before the detector
+subscribed delivered 0 of ~150 frames, and a detector's 147 reports reached no monitor. ``session.get``
+needs no such rule (a detector's query reached a store queryable declared after the detector joined).
+What each role may do (``P`` = ``fleet/@v1/{site}``):
 
 =========  ==========================================================================================
-robot r    put ``P/r/camera/*/image``, ``P/r/pose``; liveliness token ``P/r/alive``
+robot r    put ``P/r/camera/*/image``, ``P/r/pose``; liveliness token ``P/r/alive``; (subscribers to those)
 detector   read frames, poses, anomalies (hand-over); query the store; put ``P/*/anomalies/*``,
-           ``P/*/stats``; token ``P/detector/{own id}/alive``; read the detector tokens
+           ``P/*/stats`` (+ their subscribers); token ``P/detector/{own id}/alive``; read detector tokens
 store      queryable + reply on ``P/store/*``; read frames, poses, anomalies, stats (recording)
 monitor    read anomalies, poses, stats and the robots' liveliness
 =========  ==========================================================================================
@@ -85,6 +90,7 @@ def _rules(conf: FleetConfig) -> tuple[list[dict[str, Any]], dict[str, list[str]
         _rule("detector-query", "ingress", ["query"], store_keys),
         _rule("detector-replies", "egress", ["reply"], store_keys),
         _rule("detector-publish", "ingress", ["put"], [anomalies, stats]),
+        _rule("detector-subscribers", "egress", ["declare_subscriber"], [anomalies, stats]),
         _rule("detector-members-sub", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
               [keys.all_detectors_alive(site)]),
         _rule("detector-members-data", "egress", ["liveliness_token"], [keys.all_detectors_alive(site)]),
@@ -106,12 +112,13 @@ def _rules(conf: FleetConfig) -> tuple[list[dict[str, Any]], dict[str, list[str]
     }
     for r in conf.robots:
         who = robot(r.robot_id)
-        rules += [_rule(f"{who}-publish", "ingress", ["put"],
-                        [keys.robot_images(site, r.robot_id), keys.pose(site, r.robot_id)]),
+        mine = [keys.robot_images(site, r.robot_id), keys.pose(site, r.robot_id)]
+        rules += [_rule(f"{who}-publish", "ingress", ["put"], mine),
+                  _rule(f"{who}-subscribers", "egress", ["declare_subscriber"], mine),
                   _rule(f"{who}-alive", "ingress", ["liveliness_token"], [keys.robot_alive(site, r.robot_id)])]
-        grants[who] = [f"{who}-publish", f"{who}-alive"]
+        grants[who] = [f"{who}-publish", f"{who}-subscribers", f"{who}-alive"]
     shared = ["detector-read-sub", "detector-read-data", "detector-query", "detector-replies", "detector-publish",
-              "detector-members-sub", "detector-members-data"]
+              "detector-subscribers", "detector-members-sub", "detector-members-data"]
     for d in conf.bus.acl.detectors:
         who = detector(d)
         rules.append(_rule(f"{who}-alive", "ingress", ["liveliness_token"], [keys.detector_alive(site, d)]))

@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from conftest import diff_pipeline, fleet_toml, wait_until
 
@@ -78,7 +79,8 @@ def pki(tmp_path_factory) -> dict[str, Path]:
 
 
 def write_conf(tmp_path: Path, pki: dict[str, Path], *, mtls: bool = True, acl: bool = True,
-               usrpwd: bool = False, env: str | None = None, certificates: Path | None = None) -> FleetConfig:
+               usrpwd: bool = False, env: str | None = None, certificates: Path | None = None,
+               size: tuple[int, int] = (640, 480), detector: str = "") -> FleetConfig:
     """A fleet.toml for this test (router at a port the system picks) and the config it loads into."""
     extra = MONITOR
     if mtls:
@@ -89,7 +91,7 @@ def write_conf(tmp_path: Path, pki: dict[str, Path], *, mtls: bool = True, acl: 
         extra += USRPWD.format(creds=pki["creds"], env=f'password_env = "{env}"' if env else "")
     endpoint = "tls/127.0.0.1:0" if mtls else "tcp/127.0.0.1:0"
     p = tmp_path / "fleet.toml"
-    p.write_text(fleet_toml(endpoint, ROBOTS, site=SITE, size=(640, 480), extra=extra))
+    p.write_text(fleet_toml(endpoint, ROBOTS, site=SITE, size=size, extra=extra, detector=detector))
     return config.load(p)
 
 
@@ -361,6 +363,61 @@ def test_a_forged_report_never_reaches_the_monitor(tmp_path, pki):
             stop.set()
             th.join(15)
     assert not th.is_alive()
+
+
+def test_the_fleet_works_under_its_roles(tmp_path, pki, collect):
+    """Store, detector, robot and monitor joined as themselves: frames reach the detector, its queries
+    reach the store and come back, its reports reach the monitor (ACL denies only what it should)."""
+    import cv2
+    from conftest import paste, view, write_clean_run
+    from test_service import OBJ, Robot
+
+    from detector.service import DetectorService
+    from store import serve
+
+    conf = write_conf(tmp_path, pki, size=(320, 240), detector="delta = 0.2")
+    run = write_clean_run(tmp_path / "clean.mcap", "r1", conf)
+    with hub(conf) as c, member(c, "detector-d1") as ds, member(c, "robot-r1") as rs, member(c, "monitor") as ms:
+        stop, s_ready, d_ready = threading.Event(), threading.Event(), threading.Event()
+        store = threading.Thread(target=serve.main, args=(roles.as_member(c, "store"), [run], stop),
+                                 kwargs=dict(ready_event=s_ready, pipeline_factory=diff_pipeline,
+                                             serve_conf={"calibration_pairs": 4}), daemon=True)
+        svc = DetectorService(roles.as_member(c, "detector-d1"), "d1", ["r1"], {"store_wait_s": 30.0}, diff_pipeline)
+        det = threading.Thread(target=svc.run, args=(ds, stop, d_ready), daemon=True)
+        reports = collect(ms, keys.all_anomalies(SITE), messages.AnomalyReport)
+        robot = Robot(rs, c)
+        try:
+            store.start()
+            assert s_ready.wait(60), "store did not start"
+            det.start()
+            assert d_ready.wait(60), "detector did not start"
+            end = time.monotonic() + 30
+            i = 0
+            while not reports.wait_for(lambda items: any(r.report.regions for r in items), 0.05):
+                assert time.monotonic() < end, ([r.report.reason for r in reports.snapshot()], svc.stats)
+                t = 100.0 + (i % 60) / 20.0
+                robot.pose(t, 0.5 * (i % 60) / 20.0)
+                if i % 4 == 2:
+                    robot.frame(t - 0.05, paste(view(0.5 * ((i % 60) - 1) / 20.0), OBJ))
+                i += 1
+            got = [r for r in reports.snapshot() if r.report.regions]
+            assert got[0].report.status == "ok" and got[0].reference_id.startswith("clean/r1/front/")
+            assert cv2.imdecode(np.frombuffer(got[0].query_jpeg, np.uint8), cv2.IMREAD_COLOR) is not None
+            # a monitor that subscribes after the detector's publisher exists hears it too
+            late = collect(ms, keys.anomalies(SITE, "r1", "front"), messages.AnomalyReport)
+            while not late.wait_for(bool, 0.05):
+                assert time.monotonic() < end + 10, "a late subscriber heard no report"
+                t = 100.0 + (i % 60) / 20.0
+                robot.pose(t, 0.5 * (i % 60) / 20.0)
+                if i % 4 == 2:
+                    robot.frame(t - 0.05, view(0.5 * ((i % 60) - 1) / 20.0))
+                i += 1
+        finally:
+            robot.close()
+            stop.set()
+            store.join(15)
+            det.join(15)
+    assert not store.is_alive() and not det.is_alive()
 
 
 # --------------------------------------------------------------------------------------------- usrpwd
