@@ -3,8 +3,9 @@
 Processes (all children start with ``spawn``: a Zenoh session must never be forked):
 
 - this process: the **router** (a router-mode Zenoh session listening on ``bus.listen``; no ``zenohd``
-  needed; a ``:0`` port is resolved to the one the system bound, and the children join that) and the
-  console: every anomaly report with regions is printed as it arrives;
+  needed; a ``:0`` port is resolved to the one the system bound, and the children join that), with the
+  roles of ``[bus.acl]`` when enabled (``fleet.roles``; one printed line says whether the bus is open or
+  what protects it), and the console: every anomaly report with regions is printed as it arrives;
 - ``store``: ``store.serve`` with the simulated clean run, written on first start into ``store.root``
   (``fleetwatch.sources.write_sim_run``), or the runs listed in ``store.runs``;
 - ``detector-d1`` (… ``--detectors N``): ``detector.service``; several share the robots by rendezvous
@@ -17,6 +18,10 @@ Processes (all children start with ``spawn``: a Zenoh session must never be fork
 ``--connect EP`` replaces ``bus.connect`` (where the services join it). ``--no-robots`` makes this host
 the hub of a multi-host fleet: router, store, detectors and monitor, with
 real robots (``fleetwatch agent``) and more detectors connecting to ``bus.connect`` from other hosts.
+
+Each child joins as its own identity (``store``, ``detector-d1``, ``monitor``, ``robot-r1``…: its
+certificate and username); every certificate and password they need is checked before the clean run is
+simulated, so a missing file is an error in the first second, not after minutes.
 
 Ctrl-C / SIGTERM: the agents stop first (no new frames), then the detector (finishes its frame), the
 monitor and the store; the router closes last; exit code 0. A child that dies stops the fleet with code 1.
