@@ -531,3 +531,29 @@ def test_up_refuses_a_missing_certificate_before_anything_slow_starts(tmp_path, 
     assert time.monotonic() - t0 < 2.0 and not (tmp_path / "runs").exists()  # no clean run simulated
     with pytest.raises(ConfigError, match=r"--detectors 3: detector ids \['d3'\] are not in bus\.acl\.detectors"):
         up.main(write_conf(tmp_path, pki), detectors=3)
+
+
+def test_certs_command_makes_a_ca_and_one_certificate_per_identity_and_keeps_them(tmp_path, capsys):
+    import subprocess
+
+    from fleetwatch import cli
+
+    cfg = tmp_path / "fleet.toml"
+    cfg.write_text(fleet_toml("tls/127.0.0.1:7447", ROBOTS, site=SITE, extra=TLS.format(pki="certs", certs="certs")))
+    assert cli.main(["certs", "--config", str(cfg), "--host", "hub.plant-a", "--add", "detector-d7"]) == 0
+    out = tmp_path / "certs"  # [bus.tls] certificates, which does not exist before the command
+    names = {p.stem for p in out.glob("*.pem")}
+    assert names == {"ca", "hub", "robot-r1", "robot-r2", "detector-d1", "detector-d7", "store", "monitor"}
+    assert all((p.stat().st_mode & 0o077) == 0 for p in out.glob("*.key"))  # private keys: owner only
+    text = subprocess.run(["openssl", "x509", "-in", str(out / "hub.pem"), "-noout", "-text"], capture_output=True,
+                          text=True, check=True).stdout
+    assert "DNS:hub.plant-a" in text and "IP Address:127.0.0.1" in text
+    verify = subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(out / "robot-r1.pem")],
+                            capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    before = (out / "robot-r1.pem").read_bytes()
+    capsys.readouterr()
+    assert cli.main(["certs", "--config", str(cfg)]) == 0  # a second run keeps what exists
+    assert (out / "robot-r1.pem").read_bytes() == before and "wrote" not in capsys.readouterr().out
+    assert cli.main(["certs", "--config", str(cfg), "--add", "robot:r1"]) == 2  # not an identity
+    assert config.load(cfg).bus.tls.certificates == str(out)  # and now the config loads with its files

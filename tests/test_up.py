@@ -57,6 +57,7 @@ def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_conf
     out = "".join(lines)
     assert re.search(r"monitor: http://127\.0\.0\.1:[1-9]\d*/", out), out  # the port it really serves on
     assert re.search(r"router listening on tcp/127\.0\.0\.1:[1-9]\d*", out), out
+    assert "bus: OPEN — no authentication, no access control" in out  # the demo's bus, said out loud
     assert "stopped (stopped)" in out
     # every child exited by itself (0), none was killed
     tail = [x for x in lines if x.startswith("stopped (")][0]
