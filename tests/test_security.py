@@ -349,16 +349,21 @@ def test_a_forged_report_never_reaches_the_monitor(tmp_path, pki):
                 r1.put(key, forged)
                 put(det, key, mislabelled)
 
-            def genuine_ingested() -> int:
-                return api("/api/status")["counters"]["reports"]
+            sent: list[int] = []
 
-            rounds(forge, lambda: put(det, key, report("r1", seq=1)), genuine_ingested, n=1)
-            incidents = api("/api/incidents")["incidents"]
-            assert [i["robots"] for i in incidents] == [["r1"]]
+            def genuine() -> None:
+                sent.append(1000 + len(sent))
+                put(det, key, report("r1", seq=sent[-1]))
+
+            # two genuine arrivals: the second round's forgeries were sent after the monitor's subscription
+            # was surely in place, and on the detector's link its mislabelled report came first
+            rounds(forge, genuine, lambda: api("/api/status")["counters"]["reports"], n=2)
             counters = api("/api/status")["counters"]
-            assert counters["reports"] == 1 and counters["malformed"] >= 1
-            sightings = api(f"/api/incidents/{incidents[0]['id']}")["sightings"]
-            assert {s["seq"] for s in sightings} == {1}
+            assert counters["malformed"] >= 1, counters  # the mislabelled report: dropped and counted
+            incidents = api("/api/incidents")["incidents"]
+            assert [i["robots"] for i in incidents] == [["r1"]]  # nothing filed under r2
+            seqs = {s["seq"] for i in incidents for s in api(f"/api/incidents/{i['id']}")["sightings"]}
+            assert seqs and seqs <= set(sent), (seqs, sent)  # no sighting from a forged report (seq 66, 77)
         finally:
             stop.set()
             th.join(15)
