@@ -221,6 +221,30 @@ def test_a_robot_cannot_publish_as_another_robot(tmp_path, pki, auth):
             poses.close()
 
 
+def test_with_mtls_and_usrpwd_both_a_member_must_match_both(tmp_path, pki):
+    """robot-r1's certificate logged in as user robot-r2 is neither robot: no rights at all."""
+    import msgspec
+
+    conf = write_conf(tmp_path, pki, mtls=True, usrpwd=True)
+    with hub(conf) as c, member(c, "detector-d1") as det, member(c, "robot-r1") as good:
+        b = msgspec.structs.replace(c.bus, identity="robot-r2")  # user robot-r2, its password…
+        r1_cert = msgspec.structs.replace(b.tls, connect_certificate=str(pki["ours"] / "robot-r1.pem"),
+                                          connect_private_key=str(pki["ours"] / "robot-r1.key"))
+        poses = Heard(det, keys.all_poses(SITE))
+        try:
+            with bus.join(msgspec.structs.replace(b, tls=r1_cert)) as mixed:  # …and robot-r1's certificate
+
+                def forge() -> None:
+                    put(mixed, keys.pose(SITE, "r2"), pose("r2", 1))
+                    put(mixed, keys.pose(SITE, "r1"), pose("r1", 2))
+
+                rounds(forge, lambda: put(good, keys.pose(SITE, "r1"), pose("r1", 3)),
+                       lambda: poses.count(keys.pose(SITE, "r1")))
+            assert {messages.decode(p, messages.PoseMsg).seq for _, p in poses.items} == {3}
+        finally:
+            poses.close()
+
+
 def test_a_monitor_certificate_cannot_publish_anomalies_or_stats(tmp_path, pki):
     conf = write_conf(tmp_path, pki)
     key = keys.anomalies(SITE, "r1", "front")
