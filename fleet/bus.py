@@ -150,7 +150,9 @@ def password_of(up: UsrPwdConf, user: str) -> str:
             raise BusError(f"bus.usrpwd.password_env: the environment variable {up.password_env} is not set "
                            f"(it holds the password of {user!r})")
     path = up.credentials_file
-    assert path is not None  # validated: one of the two is set
+    if path is None:
+        raise BusError("[bus.usrpwd] names neither credentials_file nor password_env: no password for "
+                       f"{user!r}")
     try:
         lines = Path(path).read_text().splitlines()
     except OSError as e:

@@ -173,16 +173,11 @@ def as_member(conf: FleetConfig, identity: str) -> FleetConfig:
 
 
 def check_files(conf: FleetConfig, members: list[str]) -> None:
-    """Every certificate and password the ``members`` (and the hub) will need, checked now: a missing one
-    is a ``ConfigError`` naming it before anything slow starts, not a join failure minutes later."""
+    """Everything the hub's router and the ``members`` will need to join — their certificates, passwords,
+    TLS on every endpoint under mTLS — checked now, by building their security settings: a missing one is
+    a ``ConfigError`` naming it before anything slow starts, not a join failure minutes later."""
     from fleet import bus
 
-    tls, up = conf.bus.tls, conf.bus.usrpwd
-    for who in [HUB, *members]:
-        if tls is not None and tls.certificates:
-            bus.identity_files(tls.certificates, who)
-        if up is not None and who != HUB:
-            bus.password_of(up, who)
-    if up is not None and up.credentials_file is None:
-        raise ConfigError("bus.usrpwd.credentials_file is needed on the hub: its router accepts exactly the "
-                          "users listed there")
+    bus.security_config(conf.bus, router=True, endpoints=list(conf.bus.listen))
+    for who in members:
+        bus.security_config(as_member(conf, who).bus, router=False, endpoints=bus.join_endpoints(conf.bus))

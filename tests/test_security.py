@@ -13,6 +13,7 @@ have arrived in one of those rounds (over one link Zenoh keeps the order).
 from __future__ import annotations
 
 import contextlib
+import io
 import queue
 import shutil
 import threading
@@ -556,10 +557,17 @@ def test_up_refuses_a_missing_certificate_before_anything_slow_starts(tmp_path, 
     conf = write_conf(tmp_path, pki, certificates=partial)
     t0 = time.monotonic()
     with pytest.raises(ConfigError, match=r"no detector-d1\.pem for identity 'detector-d1'.*fleetwatch certs"):
-        up.main(conf, duration=1.0, out=open(tmp_path / "out.txt", "w"))
+        up.main(conf, duration=1.0, out=io.StringIO())
     assert time.monotonic() - t0 < 2.0 and not (tmp_path / "runs").exists()  # no clean run simulated
     with pytest.raises(ConfigError, match=r"--detectors 3: detector ids \['d3'\] are not in bus\.acl\.detectors"):
         up.main(write_conf(tmp_path, pki), detectors=3)
+    import msgspec
+
+    full = write_conf(tmp_path, pki)  # `fleetwatch up --listen tcp/…` under mTLS: refused before the clean run
+    plain = msgspec.structs.replace(full, bus=msgspec.structs.replace(full.bus, listen=["tcp/127.0.0.1:0"]))
+    with pytest.raises(ConfigError, match=r"enable_mtls is on but \['tcp/127\.0\.0\.1:0'\] is not a tls/ endpoint"):
+        up.main(plain, duration=1.0, out=io.StringIO())
+    assert not (tmp_path / "runs").exists()
 
 
 def test_certs_command_makes_a_ca_and_one_certificate_per_identity_and_keeps_them(tmp_path, capsys):
