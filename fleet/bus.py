@@ -134,8 +134,9 @@ def identity_files(folder: str, identity: str) -> tuple[str, str]:
     cert, key = Path(folder) / f"{identity}.pem", Path(folder) / f"{identity}.key"
     for p in (cert, key):
         if not p.is_file():
+            how = "" if identity == HUB else f"; `--add {identity}` for one outside fleet.toml"
             raise BusError(f"bus.tls.certificates: no {p.name} for identity {identity!r} in {folder} "
-                           f"(`fleetwatch certs` makes one certificate per identity; `--add {identity}`)")
+                           f"(`fleetwatch certs` makes the hub's and one per identity of fleet.toml{how})")
     return str(cert), str(key)
 
 
