@@ -176,9 +176,14 @@ class DetectorService:
 
     def on_report(self, sample: zenoh.Sample) -> None:
         """Follow every detector's reports: which frames were reported (for hand-over)."""
-        try:  # a report filed under another robot's key must not mark that robot's frames reported
-            rep = origin.decode(str(sample.key_expr), sample.payload.to_bytes(), messages.AnomalyReport)
+        try:
+            rep = messages.decode(sample.payload.to_bytes(), messages.AnomalyReport)
         except messages.MessageError:
+            return
+        try:  # a report filed under another robot's key must not mark that robot's frames reported
+            origin.check(str(sample.key_expr), rep)
+        except messages.MessageError as e:
+            self.counters.note(None, f"report ignored for hand-over: {e}")
             return
         self.ownership.mark_reported(rep.robot_id, rep.camera, rep.seq, rep.stamp)
 

@@ -503,6 +503,22 @@ def test_a_router_given_a_user_password_pair_refuses_its_own_clients():
         zenoh.open(cfg("client"))
 
 
+def test_a_payload_must_name_its_keys_robot_and_camera():
+    from fleet import origin
+
+    assert origin.check(keys.pose(SITE, "r1"), pose("r1")).robot_id == "r1"
+    with pytest.raises(messages.MessageError, match=r"message of 'r2' published on key .*/r1/pose \(robot 'r1'\)"):
+        origin.check(keys.pose(SITE, "r1"), pose("r2"))
+    f = frame("r1")
+    assert origin.decode(keys.image(SITE, "r1", "front"), messages.encode(f), messages.Frame) == f
+    with pytest.raises(messages.MessageError, match=r"'r1/front' published on key .*camera 'rear'"):
+        origin.check(keys.image(SITE, "r1", "rear"), f)
+    with pytest.raises(messages.MessageError, match="not a fleetwatch robot key"):
+        origin.check(keys.store_reference(SITE), pose("r1"))
+    with pytest.raises(messages.MessageError):  # undecodable: the same error type, so one except counts both
+        origin.decode(keys.pose(SITE, "r1"), b"\x00garbage", messages.PoseMsg)
+
+
 # -------------------------------------------------------------------------------- configuration, up
 def test_the_acl_gives_each_role_only_its_keys(tmp_path, pki):
     acl = roles.access_control(write_conf(tmp_path, pki))
