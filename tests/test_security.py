@@ -545,10 +545,19 @@ def test_the_acl_gives_each_role_only_its_keys(tmp_path, pki):
     ('[bus.usrpwd]\npassword_env = "hunter2!"\n', r"bus\.usrpwd\.password_env must name an environment variable"),
     ('[bus.usrpwd]\n', r"\[bus\.usrpwd\] needs credentials_file .* or password_env"),
     ('[bus.tls]\nroot_ca_certificate = "{ca}"\nenable_mtls = true\n', r"non-TLS endpoints \['tcp/127\.0\.0\.1:7447'\]"),
+    ('[bus.usrpwd]\npassword_env = "PW"\n[bus.acl]\nenabled = true\ndetectors = ["d 1"]\n',
+     r"bus\.acl\.detectors\[0\] 'd 1' is not a valid key chunk"),
+    ('[bus.usrpwd]\npassword_env = "PW"\n[bus.acl]\nenabled = true\ndetectors = []\n', r"bus\.acl\.detectors is empty"),
+    ('[bus.tls]\nroot_ca_certificate = "{ca}"\nconnect_certificate = "{ca}"\n',
+     r"bus\.tls\.connect_certificate and bus\.tls\.connect_private_key go together"),
 ])
 def test_security_settings_are_checked_with_the_key_named(tmp_path, pki, extra, match):
     text = fleet_toml("tcp/127.0.0.1:7447", ROBOTS).replace("[store]", extra.format(ca=pki["ours"] / "ca.pem")
                                                             + "\n[store]", 1)
+    if "detectors = []" in extra:  # and a peer bus: the router could not see what peers exchange
+        peer = text.replace('mode = "router"', 'mode = "peer"')
+        with pytest.raises(ConfigError, match=r"bus\.acl\.enabled needs bus\.mode = \"router\" or \"client\""):
+            config.loads(peer, "fleet.toml", str(tmp_path))
     if extra.startswith("[bus]\n"):
         text = fleet_toml("tcp/127.0.0.1:7447", ROBOTS).replace('mode = "router"', 'mode = "router"\npassword = "x"')
     with pytest.raises(ConfigError, match=match):
