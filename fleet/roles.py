@@ -14,10 +14,11 @@ key expression, message kind and flow; subjects; policies joining them), default
 a member sends into the router, egress what the router sends out to it, so reading a key takes two rules:
 the subscriber declaration in, the data out — and no rule ever pairs a message kind with both flows, or a
 reader could also write. A publisher also needs the subscriber declarations *out* on its own keys
-(egress ``declare_subscriber``): a Zenoh 1.10 client publisher uses them to decide whether to send at all
-(writer-side filtering). Measured without that rule: a robot whose publishers existed before the detector
-subscribed delivered 0 of ~150 frames, and a detector's 147 reports reached no monitor. ``session.get``
-needs no such rule (a detector's query reached a store queryable declared after the detector joined).
+(egress ``declare_subscriber``): a Zenoh 1.10 client sends a put only where it knows of a subscriber
+(writer-side filtering). Measured without that rule (0.5 s after joining): 0 of 10 puts delivered, by a
+declared publisher or ``session.put``, whether the subscriber came first or last; in the fleet a robot
+delivered 0 of ~150 frames and a detector's 147 reports reached no monitor. ``session.get`` needs no such
+rule (a detector's query reached a store queryable declared after the detector joined).
 What each role may do (``P`` = ``fleet/@v1/{site}``):
 
 =========  ==========================================================================================
