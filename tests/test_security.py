@@ -267,11 +267,13 @@ def test_a_monitor_certificate_cannot_publish_anomalies_or_stats(tmp_path, pki):
             stats.close()
 
 
-def test_an_unknown_client_cannot_read_frames_or_query_the_store(tmp_path, pki):
+def test_an_unknown_client_cannot_read_frames_or_query_the_store_and_nobody_else_can_be_the_store(tmp_path, pki):
     conf = write_conf(tmp_path, pki)
     ref = keys.store_reference(SITE)
     with hub(conf) as c, member(c, "guest") as guest, member(c, "robot-r1") as r1, \
             member(c, "detector-d1") as det, member(c, "store") as st:
+        # impostor stores (a guest, a robot) first, so their declarations precede everything below
+        fakes = [s.declare_queryable(ref, lambda q: q.reply(q.key_expr, b"FAKE keyframes")) for s in (guest, r1)]
         queryable = st.declare_queryable(ref, lambda q: q.reply(q.key_expr, b"keyframes of the clean run"))
         sniffed = Heard(guest, f"fleet/@v1/{SITE}/**")
         frames = Heard(det, keys.all_images(SITE))
@@ -279,16 +281,24 @@ def test_an_unknown_client_cannot_read_frames_or_query_the_store(tmp_path, pki):
             image = keys.image(SITE, "r1", "front")
             rounds(lambda: None, lambda: put(r1, image, frame("r1")), lambda: frames.count(image))
             assert sniffed.keys() == []
-            # the detector's query is answered (so the store is there) and the guest's is not
-            answer = wait_until(lambda: [r.ok.payload.to_bytes() for r in det.get(ref + "?robot=r1", timeout=2)
+            # the detector's query (to every queryable, every reply kept) is answered by the store alone
+            import zenoh
+
+            every = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
+            answer = wait_until(lambda: [r.ok.payload.to_bytes() for r in det.get(ref + "?robot=r1", timeout=2, **every)
                                          if r.ok is not None], 10, "the store's reply to the detector")
             assert answer == [b"keyframes of the clean run"]
-            assert list(guest.get(ref + "?robot=r1", timeout=1.0)) == []
+            # (the guest's own impostor answers it locally, inside its session: never the store)
+            heard = [r.ok.payload.to_bytes() for r in guest.get(ref + "?robot=r1", timeout=1.0, **every)
+                     if r.ok is not None]
+            assert heard == [b"FAKE keyframes"]
             assert list(guest.get(keys.store_calibration(SITE), timeout=0.5)) == []
         finally:
             sniffed.close()
             frames.close()
             queryable.undeclare()
+            for f in fakes:
+                f.undeclare()
 
 
 def _owner_stealing(members: set[str]) -> str:
