@@ -222,6 +222,26 @@ def test_a_robot_cannot_publish_as_another_robot(tmp_path, pki, auth):
             poses.close()
 
 
+def test_a_robot_cannot_keep_another_robot_alive(tmp_path, pki):
+    """The monitor's view of who is alive comes from liveliness tokens: r1 (and a guest) announcing r2
+    changes nothing; r1's own token, declared after its forgery on the same link, is seen."""
+    conf = write_conf(tmp_path, pki)
+    with hub(conf) as c, member(c, "robot-r1") as r1, member(c, "guest") as guest, member(c, "monitor") as mon:
+        seen: list[str] = []
+        sub = mon.liveliness().declare_subscriber(keys.all_robots_alive(SITE), lambda s: seen.append(str(s.key_expr)),
+                                                  history=True)
+        tokens = [guest.liveliness().declare_token(keys.robot_alive(SITE, "r2")),
+                  r1.liveliness().declare_token(keys.robot_alive(SITE, "r2")),
+                  r1.liveliness().declare_token(keys.robot_alive(SITE, "r1"))]
+        try:
+            wait_until(lambda: keys.robot_alive(SITE, "r1") in seen, 10, "r1's own token")
+            assert seen == [keys.robot_alive(SITE, "r1")]
+        finally:
+            for t in tokens:
+                t.undeclare()
+            sub.undeclare()
+
+
 def test_with_mtls_and_usrpwd_both_a_member_must_match_both(tmp_path, pki):
     """robot-r1's certificate logged in as user robot-r2 is neither robot: no rights at all."""
     import msgspec
