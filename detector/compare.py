@@ -15,8 +15,8 @@ half of the query's keypoints in the box are static matches against it, of at le
 "change" that only one reference disagrees with — a reference frame with motion blur, a person walking
 through the clean run, an object the first view hid — is dropped, while a change that the second
 comparison merely failed to propose or verify (a farther, more oblique view) stays: on the real dev set,
-dropping every region the second comparison did not also report removed 4 true and 3 false regions
-(BENCHMARKS.md). When the second comparison cannot be made at all, the first one's regions stand
+dropping every region the second comparison did not also report cost more recall than it bought
+precision (BENCHMARKS.md). When the second comparison cannot be made at all, the first one's regions stand
 (one reference is all there is). The extra comparison runs only for frames with regions, so change-free
 frames cost one comparison.
 """

@@ -168,6 +168,7 @@ class Trace:
     selected: list[np.ndarray] = field(default_factory=list)  # anomalous segment masks
     change: np.ndarray | None = None  # change map in [0, 1] at full resolution
     eps: float | None = None
+    proposals: list[Any] = field(default_factory=list)  # parallax method: every proposal with its cues and ``why``
 
 
 def _check_conf(c: dict[str, Any]) -> None:
@@ -510,6 +511,7 @@ class Pipeline:
         grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
         props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale)
+        trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
         regions = [Region(kind=k.kind, source="change", bbox=scaled_box(k.mask, scale, scale, query.shape),
                           score=float(np.clip(k.change, 0, 1)), polygon=mask_polygon(k.mask, scale),
