@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from agents.sources import open_source
-from fleet import bus, keys, messages
+from fleet import bus, images, keys, messages
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import FleetConfig, RobotConf
 from fleet.messages import PoseMsg
@@ -60,6 +60,7 @@ class AgentCounts:
     poses: int = 0
     skipped: int = 0  # frames not sent: throttled to the camera's rate, or undecodable
     errors: int = 0  # puts that raised
+    rejected: int = 0  # frames refused from their header (over the pixel cap, mislabelled): also in skipped
 
 
 def check_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -234,6 +235,7 @@ def _publish(src: Source, robot: RobotConf, aconf: dict[str, Any], pose_pub: Any
             except ValueError as e:  # SourceError and ImageError are ValueErrors
                 log.warning("agent %s: skipping frame of %s: %s", robot_id, cam, e)
                 counts.skipped += 1
+                counts.rejected += isinstance(e, images.ImageRejected)
                 continue
             if seq == 0 and (frame.width, frame.height) != sizes[cam]:
                 log.warning("agent %s: camera %s frames are %dx%d but fleet.toml says %dx%d", robot_id, cam,

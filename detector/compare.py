@@ -206,7 +206,9 @@ class FrameComparison:
                                           **common, **kw)
 
         try:
-            img = images.frame_image(frame)
+            img = images.frame_image(frame, (intr.width, intr.height))  # header checked before decoding
+        except images.ImageRejected as e:
+            return fail(f"rejected image: {e}")
         except images.ImageError as e:
             return fail(f"corrupt image: {e}")
 

@@ -223,16 +223,15 @@ def _check_conf(c: dict[str, Any]) -> None:
 
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as BGR uint8; unreadable, truncated or empty files raise ``FeatureError``."""
+    from fleet import images
+
     p = Path(path)
     if not p.is_file():
         raise FeatureError(f"{p}: no such image file")
-    data = np.fromfile(str(p), np.uint8)
-    if data.size == 0:
-        raise FeatureError(f"{p}: empty file")
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if img is None or img.size == 0:
-        raise FeatureError(f"{p}: not a readable image (corrupt, truncated or unsupported format)")
-    return img
+    try:  # header checked first: a decompression bomb is refused before any pixel is allocated
+        return images.read_file(p)
+    except images.ImageError as e:
+        raise FeatureError(str(e)) from e
 
 
 def _validate_image(image: Any, role: str) -> np.ndarray:

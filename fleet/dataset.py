@@ -153,14 +153,15 @@ class Dataset:
 
 def load_image(path: Path, expected_size: tuple[int, int] | None = None, grayscale: bool = False) -> np.ndarray:
     """Read an image with OpenCV; a missing, unreadable or wrongly sized file is a ``DatasetError``."""
-    import cv2
+    from fleet import images
 
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: image file is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{path}: not a readable image (PNG or JPEG expected)")
+    try:  # header checked before decoding (pixel cap): a bomb in a dataset is refused, not decoded
+        img = images.read_file(path, grayscale=grayscale)
+    except images.ImageError as e:
+        raise DatasetError(f"{e} (PNG or JPEG expected)") from e
     if expected_size is not None:
         w, h = expected_size
         if img.shape[1] != w or img.shape[0] != h:

@@ -148,7 +148,9 @@ def make_frame(ev: ImageEvent, robot_id: str, camera: str, seq: int, stamp: floa
     """The wire ``Frame`` of an image event; already-encoded data in the wanted encoding is passed as is,
     so the detector sees the robot's own bytes (``ValueError`` for an image that cannot be encoded)."""
     if ev.data is not None and ev.encoding == encoding:
-        return Frame(robot_id, camera, stamp, seq, ev.encoding, ev.width, ev.height, ev.data)
+        frame = Frame(robot_id, camera, stamp, seq, ev.encoding, ev.width, ev.height, ev.data)
+        images.check_frame(frame)  # header only: a bomb in a bag is refused here, never published
+        return frame
     img = ev.bgr()
     data = images.encode(img, encoding, jpeg_quality=jpeg_quality, png_compression=png_compression)
     return Frame(robot_id, camera, stamp, seq, encoding, int(img.shape[1]), int(img.shape[0]), data)

@@ -128,11 +128,12 @@ def check_pose(pose: Pose) -> None:
 
 
 # ------------------------------------------------------------------------------------------ thumbnails
-def _decode(jpeg: bytes) -> np.ndarray | None:
-    try:
-        return images.decode(jpeg, "jpeg") if jpeg else None
-    except images.ImageError:
-        return None
+def _decode(jpeg: bytes, size: tuple[int, int] = (0, 0)) -> np.ndarray | None:
+    """The report's JPEG, decoded only when its header says JPEG of ``size`` (if known) under the pixel cap.
+
+    Raises ``images.ImageError`` (``ImageRejected`` for a bomb or a mislabelled image); None when empty.
+    """
+    return images.decode(jpeg, "jpeg", *size) if jpeg else None
 
 
 def crop_pair(query: np.ndarray | None, reference: np.ndarray | None, region: Region, size: tuple[int, int],
@@ -212,6 +213,7 @@ class IncidentBuilder:
     def __init__(self, db, conf: dict[str, Any]):
         self.db = db
         self.conf = conf
+        self.rejected_images = 0  # report images refused (header over the cap, wrong size, not JPEG, corrupt)
 
     def add_report(self, msg, received_at: float | None = None) -> list[dict[str, Any]]:
         """Store the report's regions; returns ``[{"incident": ..., "sighting": ...}]`` for the live feed.
@@ -230,11 +232,19 @@ class IncidentBuilder:
         if msg.intrinsics is not None and not (msg.intrinsics.fx > 0 and msg.intrinsics.fy > 0):
             raise ReportError(f"intrinsics {msg.intrinsics} have a non-positive focal length")
 
-        qimg = _decode(msg.query_jpeg)
-        rimg = _decode(msg.reference_jpeg)
-        if msg.query_jpeg and qimg is None:
-            log.warning("%s/%s seq %d: query_jpeg does not decode; storing the sighting without images",
-                        msg.robot_id, msg.camera, msg.seq)
+        qimg = rimg = None
+        for name in ("query_jpeg", "reference_jpeg"):
+            try:  # header first: a bomb costs microseconds, and only real JPEGs are ever stored or served
+                img = _decode(getattr(msg, name), size)
+            except images.ImageError as e:
+                self.rejected_images += 1
+                log.warning("%s/%s seq %d: %s refused (%s); storing the sighting without it",
+                            msg.robot_id, msg.camera, msg.seq, name, e)
+                img = None
+            if name == "query_jpeg":
+                qimg = img
+            else:
+                rimg = img
         if size == (0, 0) and qimg is not None:
             size = (qimg.shape[1], qimg.shape[0])
         crops = [crop_pair(qimg, rimg, r, size, self.conf) for r in rep.regions]

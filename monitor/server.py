@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
+from fleet import images
 from fleet.conf import ConfigError, merge_conf
 from monitor import incidents as inc_mod
 from monitor.db import ACTIONS, KINDS, STATES, Conflict, Database, NotFound
@@ -400,6 +401,7 @@ class Monitor:
     def status(self) -> dict[str, Any]:
         with self.lock:
             counters = dict(self.counters)
+        counters["rejected_images"] = self.builder.rejected_images
         return {"site": self.site, "counters": counters, "incidents": self.db.count_incidents(),
                 "database": self.db.path,
                 "started_at": self.started_at, "now": time.time(), "queue": self._queue.qsize(),
@@ -515,6 +517,8 @@ def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
             if len(rest) == 3 and rest[0] == "sightings" and rest[2].endswith(".jpg"):
                 sid = self._id(rest[1], "sighting")
                 body = mon.db.image(sid, rest[2][:-4])
+                if not images.is_jpeg(body):  # never serve anything as a type it is not (older databases)
+                    raise ApiError(HTTPStatus.NOT_FOUND, f"sighting {sid}'s {rest[2][:-4]} image is not a JPEG")
                 return self._send(200, body, "image/jpeg", cache="max-age=86400, immutable")
             if len(rest) == 3 and rest[0] == "incidents":
                 raise ApiError(HTTPStatus.METHOD_NOT_ALLOWED, f"use POST for /api/incidents/{rest[1]}/{rest[2]}")

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fleet import bus, keys, messages
+from fleet import bus, images, keys, messages
 from fleet.config import CameraConf, FleetConfig
 from fleet.messages import AnomalyReport, Frame, PoseMsg
 from fleet.source import ImageEvent, Source, make_frame
@@ -46,11 +46,18 @@ class RecordCounts:
     poses: int = 0
     reports: int = 0
     bad: int = 0  # messages that did not decode or did not match their key
+    rejected: int = 0  # of which images refused from their header (pixel cap, size, format): also in bad
     by_camera: dict[str, int] = field(default_factory=dict)
 
 
-def _decode_sample(key: str, data: bytes, robot_id: str | None) -> Frame | PoseMsg | AnomalyReport | None:
-    """Decode a robot sample; ``MessageError`` when it is malformed or claims another robot or camera."""
+def _decode_sample(key: str, data: bytes, robot_id: str | None,
+                   sizes: dict[tuple[str, str], tuple[int, int]] | None = None) -> Frame | PoseMsg | AnomalyReport | None:
+    """Decode a robot sample; ``MessageError`` when it is malformed or claims another robot or camera.
+
+    Images are checked from their headers (``fleet.images.check``: pixel cap, format, stated size and the
+    camera's intrinsics from ``sizes``), so a bomb is never written into a run that others will decode;
+    ``images.ImageRejected`` is raised for those.
+    """
     try:
         info = keys.parse(key)
     except ValueError as e:
@@ -64,12 +71,22 @@ def _decode_sample(key: str, data: bytes, robot_id: str | None) -> Frame | PoseM
     if msg.robot_id != info.robot_id or getattr(msg, "camera", info.camera) != info.camera:
         raise messages.MessageError(
             f"message for {msg.robot_id}/{getattr(msg, 'camera', '')} arrived on key {key}")
+    if isinstance(msg, Frame):
+        images.check_frame(msg, (sizes or {}).get((msg.robot_id, msg.camera)))
+    elif isinstance(msg, AnomalyReport):
+        for name in ("query_jpeg", "reference_jpeg"):
+            if getattr(msg, name):
+                try:
+                    images.check(getattr(msg, name), "jpeg")
+                except images.ImageError as e:
+                    raise images.ImageRejected(f"{name}: {e}") from e
     return msg
 
 
 def _drain(q: queue.Queue, writer: RunWriter, counts: RecordCounts, robot_id: str | None, stop: Any,
            end: float | None, flush_s: float, kinds: tuple[type, ...],
-           before_first: Callable[[float], None] | None = None) -> None:
+           before_first: Callable[[float], None] | None = None,
+           sizes: dict[tuple[str, str], tuple[int, int]] | None = None) -> None:
     """Write queued samples until the stop marker; ``before_first(stamp)`` runs before the first write."""
     last_flush = time.monotonic()
     stopping = False
@@ -88,9 +105,10 @@ def _drain(q: queue.Queue, writer: RunWriter, counts: RecordCounts, robot_id: st
             return
         key, data = item
         try:
-            msg = _decode_sample(key, data, robot_id)
-        except messages.MessageError as e:
+            msg = _decode_sample(key, data, robot_id, sizes)
+        except (messages.MessageError, images.ImageError) as e:
             counts.bad += 1
+            counts.rejected += isinstance(e, images.ImageRejected)
             log.warning("recorder: skipping bad message on %s (%d so far): %s", key, counts.bad, e)
             continue
         if msg is None or not isinstance(msg, kinds):
@@ -127,6 +145,7 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.
     ``views=False`` leaves out the Foxglove views (half the size; replay and the store need only the wire).
     """
     robot = conf.robot(robot_id)
+    sizes = {(robot_id, c.name): (c.intrinsics.width, c.intrinsics.height) for c in robot.cameras}
     stop = stop_event if stop_event is not None else threading.Event()
     counts = RecordCounts()
     q: queue.Queue = queue.Queue()
@@ -149,14 +168,14 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.
                 ready_event.set()
             end = None if duration is None else time.monotonic() + duration
             try:
-                _drain(q, writer, counts, robot_id, stop, end, flush_s, (Frame, PoseMsg), camera_info)
+                _drain(q, writer, counts, robot_id, stop, end, flush_s, (Frame, PoseMsg), camera_info, sizes)
             finally:
                 sub.undeclare()
         # samples that arrived between the stop marker and undeclare
         while not q.empty():
             q.put(_STOP)
             _drain(q, writer, counts, robot_id, threading.Event(), None, flush_s, (Frame, PoseMsg),
-                   None if info_written else camera_info)
+                   None if info_written else camera_info, sizes)
         if not info_written:  # an empty recording still says which cameras it was for
             camera_info(time.time())
     log.info("recorded %d frames %s, %d poses into %s (%d bad messages skipped)", counts.frames,
