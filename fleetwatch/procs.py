@@ -2,17 +2,33 @@
 
 Why a helper: a Zenoh session must never be forked (a forked child hangs in ``zenoh.open``), so every child
 starts with the ``spawn`` method; and a service must stop on Ctrl-C / SIGTERM by leaving its ``with``
-blocks (sessions closed, tokens undeclared) rather than dying mid-put. Each child gets a shared stop event;
-``SIGTERM`` in the child sets it, ``SIGINT`` is left to the parent (Ctrl-C reaches the whole process group,
-the parent then stops the children in order).
+blocks (sessions closed, tokens undeclared) rather than dying mid-put. Each child gets a shared stop event.
+
+Signals: a signal handler must never take a lock — ``mp.Event.set`` (or ``threading.Event.set``) in a
+handler deadlocks when the signal lands while the same thread holds the event's lock (the issue saw 0 of 5
+children exit). So the handler only writes one byte to a pipe (async-signal-safe, no lock), and a watcher
+thread sets the event. A second signal while stopping exits at once; a child still alive ``grace_s`` after
+the first is ended with ``os._exit``.
+
+Children and their parent: a child runs in its own process group (Ctrl-C in the terminal reaches only the
+parent, which stops the children in order: agents, detectors, then the rest), yet exits on SIGTERM or
+SIGINT sent to it directly. It dies with its parent: on Linux ``prctl(PR_SET_PDEATHSIG, SIGTERM)``, and on
+every system a watch on multiprocessing's parent sentinel (a pipe the parent holds open; it becomes readable
+when the parent dies, even by ``kill -9``). ``PR_SET_PDEATHSIG`` fires when the *thread* that started the
+child ends, so start children from a thread that lives as long as they should (the main thread).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import logging
 import multiprocessing as mp
+import multiprocessing.connection
+import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -21,14 +37,95 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 SPAWN = mp.get_context("spawn")
+GRACE_S = 30.0  # after a stop signal, a child that has not finished is ended this much later
+_PR_SET_PDEATHSIG = 1
+
+
+class _SignalPipe:
+    """SIGINT/SIGTERM → one byte on a pipe (no lock in the handler); a daemon thread calls ``on_signal``."""
+
+    def __init__(self, on_signal: Callable[[int], None], extra_fds: Sequence[int] = (),
+                 on_extra: Callable[[], None] | None = None) -> None:
+        self.r, self.w = os.pipe()
+        os.set_blocking(self.w, False)
+        self.count = 0  # signals seen (written by the handler: a plain int, no lock)
+        self.on_signal, self.extra, self.on_extra = on_signal, list(extra_fds), on_extra
+        self.thread = threading.Thread(target=self._watch, name="signal-watch", daemon=True)
+        self.thread.start()
+
+    def handler(self, signum: int, _frame: Any) -> None:
+        self.count += 1
+        with contextlib.suppress(OSError):  # pipe full: a byte is already waiting
+            os.write(self.w, bytes([signum]))
+
+    def _watch(self) -> None:
+        fds = [self.r, *self.extra]
+        while True:
+            ready = mp.connection.wait(fds)
+            if self.r in ready:
+                try:
+                    data = os.read(self.r, 64)
+                except OSError:
+                    return
+                if not data:
+                    return
+                for signum in data:
+                    self.on_signal(signum)
+            for fd in self.extra:
+                if fd in ready:
+                    fds.remove(fd)
+                    if self.on_extra is not None:
+                        self.on_extra()
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            os.close(self.w)
+
+
+def _set_parent_death_signal(signum: int) -> bool:
+    """Linux: have the kernel send ``signum`` to this process when its parent dies; False elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, signum, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 def _child_entry(target: Callable[..., Any], args: tuple, kwargs: dict, stop_event: Any,
-                 log_level: int) -> None:
-    """Runs in the spawned child: SIGTERM → stop event; Ctrl-C is the parent's to handle."""
+                 log_level: int, parent_pid: int | None = None, grace_s: float = GRACE_S) -> None:
+    """Runs in the spawned child: SIGTERM/SIGINT/parent death → stop event (set by a thread, not a handler)."""
     logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s")
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
+    name = mp.current_process().name
+    with contextlib.suppress(OSError):
+        os.setpgid(0, 0)  # own group: the terminal's Ctrl-C goes to the parent, which stops us in order
+    stopping = threading.Event()
+
+    def begin_stop(why: str) -> None:
+        if stopping.is_set():
+            log.warning("%s: %s again while stopping; exiting now", name, why)
+            os._exit(128 + signal.SIGTERM)
+        stopping.set()
+        log.info("%s: %s; stopping", name, why)
+        stop_event.set()
+
+        def deadline() -> None:
+            time.sleep(grace_s)
+            log.error("%s: still running %.0f s after %s; exiting", name, grace_s, why)
+            os._exit(1)
+
+        threading.Thread(target=deadline, name="stop-deadline", daemon=True).start()
+
+    parent = mp.parent_process()
+    sentinels = [parent.sentinel] if parent is not None and parent.sentinel is not None else []
+    pipe = _SignalPipe(lambda s: begin_stop(f"signal {signal.Signals(s).name}"), sentinels,
+                       lambda: begin_stop("parent process died"))
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, pipe.handler)
+    _set_parent_death_signal(signal.SIGTERM)
+    if parent_pid is not None and os.getppid() != parent_pid:  # it died before prctl took effect
+        begin_stop("parent process died before start-up")
     target(*args, stop_event=stop_event, **kwargs)
 
 
@@ -40,7 +137,8 @@ def spawn(target: Callable[..., Any], *args: Any, name: str, stop_event: Any = N
     """
     ev = stop_event if stop_event is not None else SPAWN.Event()
     p = SPAWN.Process(target=_child_entry, name=name,
-                      args=(target, args, kwargs, ev, logging.getLogger().getEffectiveLevel()), daemon=False)
+                      args=(target, args, kwargs, ev, logging.getLogger().getEffectiveLevel(), os.getpid()),
+                      daemon=False)
     p.start()
     log.info("started %s (pid %s)", name, p.pid)
     return p, ev
@@ -79,17 +177,19 @@ def stop_on_signals(stop_event: threading.Event | None = None) -> Iterator[threa
         return
     old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def handler(signum: int, _frame: Any) -> None:
+    def on_signal(signum: int) -> None:  # runs in the watcher thread, not in the handler
         log.info("signal %s: stopping", signal.Signals(signum).name)
         ev.set()
 
+    pipe = _SignalPipe(on_signal)
     for s in old:
-        signal.signal(s, handler)
+        signal.signal(s, pipe.handler)
     try:
         yield ev
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        pipe.close()
 
 
 def wait(stop_event: Any, duration: float | None = None, poll: float = 0.2,

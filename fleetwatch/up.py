@@ -130,6 +130,9 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
     if detectors < 1:
         raise ConfigError(f"--detectors {detectors}: expected at least 1")
     conf = router_conf(conf)
+    busy = busy_ports(conf, monitor)
+    if busy:  # before anything slow: name the process holding the port (often an earlier ``up``)
+        raise ConfigError("; ".join(busy))
     stop_event = stop_event or threading.Event()
     runs = clean_runs(conf, sim_site, seed, clean_duration, out)
     # the router only listens: ``bus.connect`` is where the *clients* (children, other hosts) join it
@@ -206,6 +209,25 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
         print(f"stopped ({reason}): {printer.reports} reports, {printer.anomalous} with anomalies; "
               f"children exited {dict(zip([p.name for p, _ in order], codes, strict=True))}", file=out, flush=True)
     return 0 if reason in ("stopped", "duration") else 1
+
+
+def busy_ports(conf: FleetConfig, monitor: bool = True) -> list[str]:
+    """What is already listening on the router's TCP endpoints or the monitor's port, naming the holder."""
+    from fleet import ports
+
+    out = []
+    for ep in conf.bus.listen:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.split("#")[0].rpartition(":")
+        if proto in ("tcp", "tls") and port.isdigit():
+            msg = ports.check_free(host.strip("[]"), int(port), f"bus.listen {ep}")
+            if msg:
+                out.append(msg)
+    if monitor:
+        msg = ports.check_free(conf.monitor.host, conf.monitor.port, "monitor.port")
+        if msg:
+            out.append(msg)
+    return out
 
 
 def _wait_ready(ready: Any, children: list, stop_event: Any, timeout: float, what: str) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import json
 import logging
 import math
@@ -684,8 +685,11 @@ def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
         try:
             httpd = _Server((mconf["host"], int(mconf["port"])), make_handler(mon))
         except OSError as e:
-            raise MonitorError(f"cannot serve on {mconf['host']}:{mconf['port']} ({e.strerror}); is another "
-                               "monitor running? choose another --port") from e
+            from fleet import ports
+
+            why = ports.busy_message(int(mconf["port"]), "monitor.port") if e.errno == errno.EADDRINUSE else \
+                "is another monitor running? choose another --port"
+            raise MonitorError(f"cannot serve on {mconf['host']}:{mconf['port']} ({e.strerror}): {why}") from e
         port = httpd.server_address[1]
         url = f"http://{mconf['host']}:{port}/"
         try:

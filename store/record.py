@@ -50,8 +50,8 @@ class RecordCounts:
     by_camera: dict[str, int] = field(default_factory=dict)
 
 
-def _decode_sample(key: str, data: bytes, robot_id: str | None,
-                   sizes: dict[tuple[str, str], tuple[int, int]] | None = None) -> Frame | PoseMsg | AnomalyReport | None:
+def _decode_sample(key: str, data: bytes, robot_id: str | None, sizes: dict[tuple[str, str], tuple[int, int]]
+                   | None = None) -> Frame | PoseMsg | AnomalyReport | None:
     """Decode a robot sample; ``MessageError`` when it is malformed or claims another robot or camera.
 
     Images are checked from their headers (``fleet.images.check``: pixel cap, format, stated size and the
