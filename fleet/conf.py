@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -27,3 +28,25 @@ def merge_conf(default: Mapping[str, Any], user: Mapping[str, Any] | None, where
         else:
             out[key] = value
     return out
+
+
+def check_number(where: str, value: Any, *, integer: bool = False, minimum: float | None = None,
+                 maximum: float | None = None, exclusive_min: bool = False) -> float | int:
+    """``value`` if it is a finite number in range (an ``int`` when ``integer``), else a ``ConfigError``
+    naming ``where``. Booleans and strings are not numbers (TOML ``"abc"`` or ``true`` are typos here)."""
+    kind = "an integer" if integer else "a number"
+    rng = ""
+    if minimum is not None:
+        rng += f" {'>' if exclusive_min else '≥'} {minimum:g}"
+    if maximum is not None:
+        rng += f"{',' if rng else ''} ≤ {maximum:g}"
+    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok:
+        raise ConfigError(f"{where} = {value!r}; expected {kind}{rng}")
+    if not math.isfinite(value):
+        raise ConfigError(f"{where} = {value!r}; expected a finite number{rng}")
+    if minimum is not None and (value <= minimum if exclusive_min else value < minimum):
+        raise ConfigError(f"{where} = {value!r}; expected {kind}{rng}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(f"{where} = {value!r}; expected {kind}{rng}")
+    return value

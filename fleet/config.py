@@ -8,6 +8,7 @@ checked by the component's own ``default_conf`` merge, which lists the valid key
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -16,7 +17,7 @@ import tomllib
 from msgspec import field
 
 from fleet import keys
-from fleet.conf import ConfigError
+from fleet.conf import ConfigError, check_number
 from fleet.geometry import CameraModel, Pose
 
 
@@ -77,6 +78,8 @@ class MonitorConf(msgspec.Struct, forbid_unknown_fields=True):
     port: int = 8765  # 0: any free port (the monitor logs the URL it serves)
     database: str = "monitor.sqlite"
     merge_radius_m: float = 1.0
+    accounts: str | None = None  # operator accounts file (monitor.auth); none: a one-time token, loopback only
+    allowed_hosts: list[str] = []  # Host names the page answers to besides the loopback names (DNS rebinding)
     settings: dict[str, Any] = {}  # monitor.server.default_conf overrides (keep_images, max_range_m, ...)
 
 
@@ -110,6 +113,57 @@ class FleetConfig(msgspec.Struct, forbid_unknown_fields=True):
         """Resolve a path from the config relative to the config file's directory."""
         q = Path(p)
         return q if q.is_absolute() else Path(self.base_dir) / q
+
+
+# zenoh locators: <protocol>/<address>[#metadata]; the IP protocols need host:port
+_IP_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.%\w]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})(#.*)?$")
+_OTHER_ENDPOINT = re.compile(r"^(unixsock-stream|unixpipe|vsock|serial)/\S+$")
+
+
+def check_endpoint(ep: Any, where: str) -> str:
+    """A Zenoh endpoint such as ``tcp/127.0.0.1:7447`` or ``tls/[::1]:7447``; else a ``ConfigError`` naming it."""
+    if not isinstance(ep, str):
+        raise ConfigError(f"{where} = {ep!r}; expected an endpoint string like \"tcp/127.0.0.1:7447\"")
+    m = _IP_ENDPOINT.match(ep)
+    if m:
+        if not 0 <= int(m.group(3)) <= 65535:
+            raise ConfigError(f"{where} = {ep!r}: port {m.group(3)} is out of range 0..65535")
+        return ep
+    if _OTHER_ENDPOINT.match(ep):
+        return ep
+    raise ConfigError(f"{where} = {ep!r}: not an endpoint; expected <protocol>/<host>:<port>, e.g. "
+                      "\"tcp/127.0.0.1:7447\" (protocols: tcp, udp, tls, quic, ws, unixsock-stream)")
+
+
+def _validate_ranges(cfg: FleetConfig, source: str) -> None:
+    """Every number finite and in range, every endpoint parsed — before any service starts (issue 11)."""
+    from fleet.images import MAX_PIXELS
+
+    for i, r in enumerate(cfg.robots):
+        check_number(f"{source}: robots[{i}].pose_rate_hz", r.pose_rate_hz, minimum=0, exclusive_min=True,
+                     maximum=10_000)
+        for j, c in enumerate(r.cameras):
+            where = f"{source}: robots[{i}].cameras[{j}]"
+            check_number(f"{where}.rate_hz", c.rate_hz, minimum=0, exclusive_min=True, maximum=1000)
+            k = c.intrinsics
+            for name in ("fx", "fy", "cx", "cy"):
+                check_number(f"{where}.intrinsics.{name}", getattr(k, name))
+            if k.width * k.height > MAX_PIXELS:
+                raise ConfigError(f"{where}.intrinsics is {k.width}×{k.height}, over the {MAX_PIXELS:,}-pixel "
+                                  "cap of fleet.images")
+    for name in ("listen", "connect"):
+        for i, ep in enumerate(getattr(cfg.bus, name)):
+            check_endpoint(ep, f"{source}: bus.{name}[{i}]")
+    check_number(f"{source}: store.top_k", cfg.store.top_k, integer=True, minimum=1, maximum=100)
+    check_number(f"{source}: detector.max_distance", cfg.detector.max_distance, minimum=0, exclusive_min=True)
+    check_number(f"{source}: detector.max_angle_deg", cfg.detector.max_angle_deg, minimum=0, exclusive_min=True,
+                 maximum=180)
+    if isinstance(cfg.detector.delta, float):
+        check_number(f"{source}: detector.delta", cfg.detector.delta, minimum=0, maximum=1)
+    check_number(f"{source}: monitor.merge_radius_m", cfg.monitor.merge_radius_m, minimum=0, exclusive_min=True)
+    for name in ("host", "database"):
+        if not getattr(cfg.monitor, name).strip():
+            raise ConfigError(f"{source}: monitor.{name} is empty")
 
 
 def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
@@ -153,6 +207,7 @@ def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
     for r in cfg.detector.robots:
         if r not in seen:
             raise ConfigError(f"{source}: detector.robots names {r!r}, which is not among robots {sorted(seen)}")
+    _validate_ranges(cfg, source)
     return cfg
 
 

@@ -15,18 +15,20 @@ import json
 import logging
 import math
 import queue
+import selectors
+import socket
 import threading
 import time
 from collections.abc import Sequence
 from datetime import datetime
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
 from fleet import images
-from fleet.conf import ConfigError, merge_conf
+from fleet.conf import ConfigError, check_number, merge_conf
 from monitor import incidents as inc_mod
 from monitor.db import ACTIONS, KINDS, STATES, Conflict, Database, NotFound
 
@@ -51,7 +53,47 @@ default_conf: dict[str, Any] = {
     "sse_queue": 2000,  # events buffered per page; a page that falls further behind is disconnected
     "sse_heartbeat_s": 15.0,  # comment lines keep proxies from closing an idle stream
     "sse_max_clients": 64,
+    "accounts": "",  # [monitor] accounts: operator accounts file (relative to fleet.toml); "" = token mode
+    "allowed_hosts": [],  # [monitor] allowed_hosts: Host header names accepted besides loopback ones
+    "http_workers": 16,  # threads serving requests (event streams get sse_max_clients more)
+    "request_timeout_s": 10.0,  # a request must arrive (and a kept-alive connection be reused) within this
+    "max_pending_connections": 512,  # connected but silent sockets waited on; beyond this the oldest is closed
+    "session_ttl_s": 43200.0,  # operator sessions last this long (a restart ends them too)
+    "cookie_secure": False,  # set with a TLS reverse proxy in front: the session cookie then needs HTTPS
 }
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+# key → (integer?, minimum, exclusive minimum?, maximum): every number checked at start (issue 11)
+_NUMBERS: dict[str, tuple[bool, float, bool, float | None]] = {
+    "port": (True, 0, False, 65535), "merge_radius_m": (False, 0, True, None), "max_range_m": (False, 0, True, None),
+    "min_baseline_m": (False, 0, False, None), "min_angle_deg": (False, 0, False, 180),
+    "max_rays": (True, 2, False, None), "unlocated_window_s": (False, 0, False, None),
+    "unlocated_iou": (False, 0, False, 1), "keep_images": (True, 1, False, None),
+    "keep_sightings": (True, 1, False, None), "crop_px": (True, 16, False, 4096),
+    "crop_margin": (False, 0, False, 10), "jpeg_quality": (True, 1, False, 100),
+    "ingest_queue": (True, 1, False, None), "trajectory_points": (True, 1, False, None),
+    "trajectory_step_m": (False, 0, False, None), "pose_push_hz": (False, 0, True, 100),
+    "sse_queue": (True, 1, False, None), "sse_heartbeat_s": (False, 0, True, None),
+    "sse_max_clients": (True, 1, False, 10_000), "http_workers": (True, 1, False, 1024),
+    "request_timeout_s": (False, 0, True, 3600), "max_pending_connections": (True, 1, False, 100_000),
+    "session_ttl_s": (False, 0, True, None),
+}
+
+
+def check_settings(merged: dict[str, Any], where: str = "[monitor]") -> dict[str, Any]:
+    """Range-check every monitor setting; a ``ConfigError`` names the key (``ingest_queue = "abc"``, ...)."""
+    for key, (integer, lo, excl, hi) in _NUMBERS.items():
+        check_number(f"{where} {key}", merged[key], integer=integer, minimum=lo, exclusive_min=excl, maximum=hi)
+    for key in ("host", "database", "accounts"):
+        if not isinstance(merged[key], str):
+            raise ConfigError(f"{where} {key} = {merged[key]!r}; expected a string")
+    if not isinstance(merged["cookie_secure"], bool):
+        raise ConfigError(f"{where} cookie_secure = {merged['cookie_secure']!r}; expected true or false")
+    hosts = merged["allowed_hosts"]
+    if not isinstance(hosts, list) or not all(isinstance(h, str) and h and "/" not in h for h in hosts):
+        raise ConfigError(f"{where} allowed_hosts = {hosts!r}; expected a list of host names like [\"hub.site\"]")
+    return merged
 
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                   ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png",
@@ -431,28 +473,114 @@ def _parse_time(name: str, value: str) -> float:
     return dt.timestamp()
 
 
-def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
-    """The request handler class bound to one ``Monitor``."""
+MAX_ID = 2 ** 63 - 1  # SQLite's INTEGER: a larger id cannot exist (and would overflow the driver)
+COOKIE = "fw_session"
+
+
+def host_name(host: str) -> str:
+    """The name part of a ``Host`` header (``[::1]:8765`` → ``::1``, ``Hub.Site:80`` → ``hub.site``)."""
+    h = host.strip().lower()
+    if h.startswith("["):
+        return h[1:h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+def allowed_hosts(conf: dict[str, Any]) -> set[str]:
+    """Host names the page answers to: the loopback names, the address it serves on, ``allowed_hosts``."""
+    out = {*LOOPBACK_HOSTS, *(h.lower() for h in conf["allowed_hosts"])}
+    if conf["host"] not in ("0.0.0.0", "::", ""):
+        out.add(host_name(conf["host"]))
+    return out
+
+
+def make_handler(mon: Monitor, auth: Any = None) -> type[BaseHTTPRequestHandler]:
+    """The request handler class bound to one ``Monitor`` and its ``monitor.auth.Auth``.
+
+    Every request: the ``Host`` header must be an allowed name (DNS rebinding). Every POST: same origin
+    (``Origin`` equal to ``Host``, no ``Sec-Fetch-Site: cross-site``) and ``Content-Type: application/json``
+    (a cross-site form cannot send it without a preflight, which is never granted). A state change also
+    needs a session cookie and its CSRF token in ``X-CSRF-Token``; the operator recorded is the session's.
+    """
+    from monitor.auth import Auth
+
+    auth = auth if auth is not None else Auth(None)
+    hosts = allowed_hosts(mon.conf)
+    secure = "; Secure" if mon.conf["cookie_secure"] else ""
 
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
         server_version = "fleetwatch-monitor"
+        timeout = float(mon.conf["request_timeout_s"])  # a silent or slow client frees its thread after this
+        rbufsize = 0  # unbuffered: a kept-alive connection can go back to the server's waiting set between requests
 
         def log_message(self, fmt: str, *args: Any) -> None:  # route http.server's chatter to logging
             log.debug("%s %s", self.address_string(), fmt % args)
 
+        def handle(self) -> None:
+            """One request per turn: a kept-alive connection then waits in the server's selector, not in a thread."""
+            self.close_connection = True
+            self.handle_one_request()
+
         # ---------------------------------------------------------- responses
-        def _send(self, status: int, body: bytes, ctype: str, cache: str = "no-cache") -> None:
+        def _send(self, status: int, body: bytes, ctype: str, cache: str = "no-cache",
+                  headers: dict[str, str] | None = None) -> None:
             self.send_response(status)
             self.send_header("Content-Type", ctype)
             self.send_header("Content-Length", str(len(body)))
             self.send_header("Cache-Control", cache)
+            self.send_header("X-Content-Type-Options", "nosniff")  # a body is only ever its stated type
+            self.send_header("X-Frame-Options", "DENY")  # no clickjacking of the action buttons
+            self.send_header("Referrer-Policy", "no-referrer")
+            for k, v in (headers or {}).items():
+                self.send_header(k, v)
             self.end_headers()
             if self.command != "HEAD":
                 self.wfile.write(body)
 
-        def _json(self, obj: Any, status: int = 200) -> None:
-            self._send(status, json.dumps(obj, separators=(",", ":")).encode(), "application/json")
+        def _json(self, obj: Any, status: int = 200, headers: dict[str, str] | None = None) -> None:
+            self._send(status, json.dumps(obj, separators=(",", ":")).encode(), "application/json", headers=headers)
+
+        # ---------------------------------------------------------- checks
+        def _check_host(self) -> None:
+            host = self.headers.get("Host")
+            if not host:
+                raise ApiError(HTTPStatus.BAD_REQUEST, "missing Host header")
+            if host_name(host) not in hosts:
+                raise ApiError(HTTPStatus.MISDIRECTED_REQUEST,
+                               f"Host {host[:100]!r} is not a name this monitor answers to; add it to "
+                               "[monitor] allowed_hosts if it is yours")
+
+        def _check_same_origin(self) -> None:
+            if (self.headers.get("Sec-Fetch-Site") or "").lower() == "cross-site":
+                raise ApiError(HTTPStatus.FORBIDDEN, "cross-site request refused")
+            origin = self.headers.get("Origin")
+            if origin is not None and (origin == "null" or
+                                       urlsplit(origin).netloc.lower() != (self.headers.get("Host") or "").lower()):
+                raise ApiError(HTTPStatus.FORBIDDEN, f"cross-origin request refused (Origin {origin[:100]!r})")
+            ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
+            if ctype != "application/json":
+                raise ApiError(HTTPStatus.UNSUPPORTED_MEDIA_TYPE,
+                               f"POST needs Content-Type: application/json, not {ctype or 'none'!r}")
+
+        def _sid(self) -> str | None:
+            from http.cookies import CookieError, SimpleCookie
+
+            try:
+                c = SimpleCookie(self.headers.get("Cookie") or "")
+            except CookieError:
+                return None
+            m = c.get(COOKIE)
+            return m.value if m else None
+
+        def _operator_session(self) -> Any:
+            s = auth.session(self._sid())
+            if s is None:
+                raise ApiError(HTTPStatus.UNAUTHORIZED, "log in as an operator first (POST /api/login)")
+            import hmac
+
+            if not hmac.compare_digest((self.headers.get("X-CSRF-Token") or "").encode(), s.csrf.encode()):
+                raise ApiError(HTTPStatus.FORBIDDEN, "missing or wrong X-CSRF-Token (GET /api/session gives it)")
+            return s
 
         def _error(self, status: HTTPStatus, message: str) -> None:
             self._json({"error": message, "status": int(status)}, int(status))
@@ -462,6 +590,7 @@ def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
                 url = urlsplit(self.path)
                 parts = [p for p in url.path.split("/") if p]
                 q = {k: v[-1] for k, v in parse_qs(url.query, keep_blank_values=True).items()}
+                self._check_host()
                 if method == "GET":
                     self._get(parts, q)
                 else:
@@ -511,6 +640,10 @@ def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
                 return self._json({"robots": mon.robots_list()})
             if rest == ["status"]:
                 return self._json(mon.status())
+            if rest == ["session"]:
+                s = auth.session(self._sid())
+                return self._json({"mode": auth.mode, "operator": s.operator if s else None,
+                                   "csrf": s.csrf if s else None})
             if rest == ["events"]:
                 if self.command == "HEAD":
                     raise ApiError(HTTPStatus.METHOD_NOT_ALLOWED, "the event stream needs GET")
@@ -535,33 +668,57 @@ def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
             if length > 65536:
                 raise ApiError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "request body over 64 KiB")
             raw = self.rfile.read(length) if length else b""
+            self._check_same_origin()
+            body: dict[str, Any] = {}
+            if raw.strip():
+                try:
+                    body = json.loads(raw)
+                except ValueError as e:
+                    raise ApiError(HTTPStatus.BAD_REQUEST, f"request body is not JSON: {e}") from None
+                if not isinstance(body, dict):
+                    raise ApiError(HTTPStatus.BAD_REQUEST, "request body must be a JSON object")
+            if parts == ["api", "login"]:
+                return self._login(body)
+            if parts == ["api", "logout"]:
+                self._operator_session()
+                auth.logout(self._sid())
+                return self._json({"operator": None}, headers={
+                    "Set-Cookie": f"{COOKIE}=; Path=/; Max-Age=0; HttpOnly; SameSite=Strict{secure}"})
             if len(parts) == 4 and parts[:2] == ["api", "incidents"]:
                 iid = self._id(parts[2], "incident")
                 action = parts[3]
                 if action not in ACTIONS:
                     raise ApiError(HTTPStatus.BAD_REQUEST,
                                    f"unknown action {action!r} (valid: {', '.join(ACTIONS)})")
-                body: dict[str, Any] = {}
-                if raw.strip():
-                    try:
-                        body = json.loads(raw)
-                    except ValueError as e:
-                        raise ApiError(HTTPStatus.BAD_REQUEST, f"request body is not JSON: {e}") from None
-                    if not isinstance(body, dict):
-                        raise ApiError(HTTPStatus.BAD_REQUEST, "request body must be a JSON object")
-                operator, note = body.get("operator", ""), body.get("note", "")
-                if not isinstance(operator, str) or not isinstance(note, str):
-                    raise ApiError(HTTPStatus.BAD_REQUEST, "operator and note must be strings")
-                d = mon.db.apply_action(iid, action, operator[:200], note[:2000])
-                log.info("incident %d: %s by %s", iid, action, operator or "(anonymous)")
+                session = self._operator_session()  # 401 / 403 before anything is looked up or changed
+                note = body.get("note", "")
+                if not isinstance(note, str):
+                    raise ApiError(HTTPStatus.BAD_REQUEST, "note must be a string")
+                # the operator is the session's: a body's "operator" field is ignored
+                d = mon.db.apply_action(iid, action, session.operator, note[:2000])
+                log.info("incident %d: %s by %s", iid, action, session.operator)
                 mon.broker.publish("incident", d)
                 return self._json(d)
             raise ApiError(HTTPStatus.NOT_FOUND, f"no API endpoint {self.path!r} for POST")
 
+        def _login(self, body: dict[str, Any]) -> None:
+            client = self.client_address[0] if self.client_address else ""
+            if auth.throttled(client):
+                raise ApiError(HTTPStatus.TOO_MANY_REQUESTS, "too many failed logins; wait a minute")
+            operator = body.get("operator") or ("local" if auth.mode == "token" else "")
+            secret = body.get("password", body.get("token", ""))
+            got = auth.login(operator, secret, client)
+            if got is None:
+                what = "token" if auth.mode == "token" else "operator name or password"
+                raise ApiError(HTTPStatus.UNAUTHORIZED, f"wrong {what}")
+            sid, s = got
+            cookie = f"{COOKIE}={sid}; Path=/; Max-Age={int(auth.ttl_s)}; HttpOnly; SameSite=Strict{secure}"
+            self._json({"mode": auth.mode, "operator": s.operator, "csrf": s.csrf}, headers={"Set-Cookie": cookie})
+
         @staticmethod
         def _id(text: str, what: str) -> int:
-            if not text.isdigit():
-                raise ApiError(HTTPStatus.NOT_FOUND, f"no {what} {text!r} (ids are positive integers)")
+            if not (text.isascii() and text.isdigit()) or int(text) > MAX_ID:
+                raise ApiError(HTTPStatus.NOT_FOUND, f"no {what} {text[:40]!r} (ids are integers from 1 to 2^63-1)")
             return int(text)
 
         @staticmethod
@@ -637,9 +794,127 @@ def make_handler(mon: Monitor) -> type[BaseHTTPRequestHandler]:
     return Handler
 
 
-class _Server(ThreadingHTTPServer):
-    daemon_threads = True
+class _Server(HTTPServer):
+    """An HTTP server with a bounded worker pool, where silent connections cost no thread.
+
+    ``ThreadingHTTPServer`` gave every connection a thread that blocked, without a timeout, until the
+    client spoke: 300 half-open connections made the page 503 (issue 11). Here an accepted connection
+    waits in a selector until it has bytes to read (at most ``max_pending`` wait, each at most
+    ``timeout`` seconds); only then does one of ``workers`` threads serve one request, and a kept-alive
+    connection goes back to the selector between requests. When every worker is busy and the backlog
+    is full, a request gets a quick 503 instead of waiting without bound.
+    """
+
     allow_reuse_address = True
+    request_queue_size = 128
+
+    def __init__(self, addr: tuple[str, int], handler: type, *, workers: int, timeout: float, max_pending: int):
+        super().__init__(addr, handler)
+        import concurrent.futures
+
+        self.workers, self.timeout_s, self.max_pending = workers, timeout, max_pending
+        self.pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="monitor-http")
+        self._busy = 0
+        self._busy_lock = threading.Lock()
+        self._new: queue.SimpleQueue = queue.SimpleQueue()
+        self._parked: collections.OrderedDict[Any, tuple[Any, float]] = collections.OrderedDict()
+        self._sel = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ)
+        self._closed = threading.Event()
+        self._parker = threading.Thread(target=self._park_loop, name="monitor-conns", daemon=True)
+        self._parker.start()
+
+    # serve_forever's thread accepts; a connection is then parked until it has something to say
+    def process_request(self, request: Any, client_address: Any) -> None:
+        self._park(request, client_address)
+
+    def _park(self, sock: Any, addr: Any) -> None:
+        self._new.put((sock, addr))
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"x")
+
+    def _park_loop(self) -> None:
+        while not self._closed.is_set():
+            for key, _ in self._sel.select(0.25):
+                if key.fileobj is self._wake_r:
+                    with contextlib.suppress(OSError):
+                        self._wake_r.recv(4096)
+                    continue
+                sock = key.fileobj
+                self._sel.unregister(sock)
+                addr, _ = self._parked.pop(sock, (None, 0.0))
+                self._dispatch(sock, addr)
+            while True:
+                try:
+                    sock, addr = self._new.get_nowait()
+                except queue.Empty:
+                    break
+                try:
+                    self._sel.register(sock, selectors.EVENT_READ)
+                except (ValueError, OSError):  # closed meanwhile
+                    continue
+                self._parked[sock] = (addr, time.monotonic() + self.timeout_s)
+                while len(self._parked) > self.max_pending:  # the oldest silent connection gives way
+                    self._drop(next(iter(self._parked)))
+            now = time.monotonic()
+            for sock, (_, deadline) in list(self._parked.items()):
+                if deadline > now:
+                    break  # ordered by arrival, so by deadline
+                self._drop(sock)
+
+    def _drop(self, sock: Any) -> None:
+        self._parked.pop(sock, None)
+        with contextlib.suppress(KeyError, ValueError, OSError):
+            self._sel.unregister(sock)
+        self.shutdown_request(sock)
+
+    def _dispatch(self, sock: Any, addr: Any) -> None:
+        with self._busy_lock:
+            full = self._busy >= self.workers * 4  # workers busy and a backlog of 3x as many queued
+            if not full:
+                self._busy += 1
+        if full:
+            with contextlib.suppress(OSError):
+                sock.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                             b"Content-Length: 45\r\nConnection: close\r\n\r\n"
+                             b'{"error":"monitor is busy","status":503}     ')
+            self.shutdown_request(sock)
+            return
+        try:
+            self.pool.submit(self._work, sock, addr)
+        except RuntimeError:  # pool shut down
+            with self._busy_lock:
+                self._busy -= 1
+            self.shutdown_request(sock)
+
+    def _work(self, sock: Any, addr: Any) -> None:
+        keep = False
+        try:
+            handler = self.RequestHandlerClass(sock, addr, self)
+            keep = not handler.close_connection and not self._closed.is_set()
+        except Exception:  # noqa: BLE001 — one connection never takes the server down
+            log.debug("error on a connection from %s", addr, exc_info=True)
+        finally:
+            with self._busy_lock:
+                self._busy -= 1
+        if keep:
+            self._park(sock, addr)
+        else:
+            self.shutdown_request(sock)
+
+    def server_close(self) -> None:
+        self._closed.set()
+        super().server_close()
+        self._parker.join(2)
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for sock in list(self._parked):
+            self._drop(sock)
+        with contextlib.suppress(OSError):
+            self._wake_r.close()
+            self._wake_w.close()
+        self._sel.close()
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -647,14 +922,30 @@ def monitor_conf(conf, overrides: dict[str, Any] | None = None) -> dict[str, Any
     """The merged settings: ``default_conf`` ← ``[monitor]`` of ``fleet.toml`` ← ``overrides``."""
     m = conf.monitor
     section = {"host": m.host, "port": m.port, "database": str(conf.path(m.database)),
-               "merge_radius_m": m.merge_radius_m}
+               "merge_radius_m": m.merge_radius_m, "accounts": str(conf.path(m.accounts)) if m.accounts else "",
+               "allowed_hosts": list(m.allowed_hosts)}
     merged = merge_conf(default_conf, section, "[monitor]")
     # the free-form ``[monitor.settings]`` table tunes the rest of default_conf
     merged = merge_conf(merged, m.settings, "[monitor.settings]")
     merged = merge_conf(merged, overrides, "[monitor]")
-    if not merged["merge_radius_m"] > 0:
-        raise ConfigError(f"[monitor] merge_radius_m = {merged['merge_radius_m']!r}; expected a positive number")
+    check_settings(merged)
+    if not merged["accounts"] and not is_loopback(merged["host"]):
+        raise ConfigError(f"[monitor] host = {merged['host']!r} serves beyond this machine, so operators need "
+                          "accounts: set [monitor] accounts = \"operators.txt\" and add one with "
+                          "`fleetwatch monitor --add-operator NAME` (see README, Monitor accounts)")
     return merged
+
+
+def is_loopback(host: str) -> bool:
+    """``127.0.0.0/8``, ``::1`` or ``localhost``: the page is reachable from this machine only."""
+    import ipaddress
+
+    if host in ("localhost",):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
@@ -677,13 +968,19 @@ def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
     log.info("monitor settings: %s", json.dumps(mconf, sort_keys=True))
     stop = stop_event if stop_event is not None else threading.Event()
 
+    from monitor.auth import Auth, read_accounts
+
+    auth = Auth(read_accounts(mconf["accounts"]) if mconf["accounts"] else None, ttl_s=float(mconf["session_ttl_s"]))
     db = Database.open(mconf["database"])
     try:
         robots = {r.robot_id: [c.name for c in r.cameras] for r in conf.robots}
         cameras = {(r.robot_id, c.name): (c.intrinsics, c.extrinsics) for r in conf.robots for c in r.cameras}
         mon = Monitor(db, mconf, robots, conf.site, cameras)
         try:
-            httpd = _Server((mconf["host"], int(mconf["port"])), make_handler(mon))
+            httpd = _Server((mconf["host"], int(mconf["port"])), make_handler(mon, auth),
+                            workers=int(mconf["http_workers"]) + int(mconf["sse_max_clients"]),
+                            timeout=float(mconf["request_timeout_s"]),
+                            max_pending=int(mconf["max_pending_connections"]))
         except OSError as e:
             from fleet import ports
 
@@ -691,7 +988,9 @@ def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
                 "is another monitor running? choose another --port"
             raise MonitorError(f"cannot serve on {mconf['host']}:{mconf['port']} ({e.strerror}): {why}") from e
         port = httpd.server_address[1]
-        url = f"http://{mconf['host']}:{port}/"
+        host = mconf["host"]
+        url = f"http://{'[' + host + ']' if ':' in host else host}:{port}/"
+        login_url = url if auth.token is None else f"{url}#token={auth.token}"
         try:
             with contextlib.ExitStack() as stack:
                 try:
@@ -725,8 +1024,12 @@ def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
                                                name="monitor-http", daemon=True)
                 http_thread.start()
                 log.info("monitor at %s (database %s, site %s)", url, mconf["database"], site)
+                if auth.token is not None:
+                    # no accounts file (loopback only): this link logs an operator in; anyone else may only read
+                    (log.info if url_out is not None else log.warning)(
+                        "no [monitor] accounts: operators log in with the one-time link %s", login_url)
                 if url_out is not None:
-                    url_out.put(url)
+                    url_out.put(login_url)
                 if ready_event is not None:
                     ready_event.set()
                 try:

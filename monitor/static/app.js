@@ -287,10 +287,50 @@ function incidentCard(inc) {
     actionButtons(inc)));
 }
 
+// ------------------------------------------------------------------------------------------ operator session
+// State changes need a logged-in operator (a session cookie, HttpOnly) and the session's CSRF token in a
+// header; the operator recorded is the session's. Without an accounts file the monitor prints a link with a
+// one-time token (#token=…, never sent to the server in the URL): the page logs in with it by itself.
+const auth = { mode: "", operator: null, csrf: null };
+function renderAuth() {
+  const inSession = Boolean(auth.operator);
+  $("#login-form").hidden = inSession;
+  $("#whoami-box").hidden = !inSession;
+  $("#whoami").textContent = auth.operator || "";
+  $("#secret").placeholder = auth.mode === "token" ? "token from the printed link" : "password";
+}
+async function refreshSession() {
+  try { Object.assign(auth, await api("/api/session")); } catch (e) { console.error(e); }
+  renderAuth();
+}
+async function login(operator, secret, quiet = false) {
+  try {
+    Object.assign(auth, await api("/api/login", {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ operator, password: secret }),
+    }));
+    if (auth.mode === "token") sessionStorage.setItem("fleetwatch.token", secret);
+  } catch (e) {
+    if (!quiet) alert(`Could not log in: ${e.message}`);
+  }
+  renderAuth();
+}
+async function logout() {
+  try {
+    await api("/api/logout", { method: "POST", headers: { "Content-Type": "application/json", "X-CSRF-Token": auth.csrf || "" }, body: "{}" });
+  } catch (e) { console.error(e); }
+  auth.operator = null; auth.csrf = null; // token mode: the tab keeps the token, "log in" reuses it
+  renderAuth();
+}
+
 async function act(id, action) {
+  if (!auth.operator) {
+    alert(`Log in as an operator to ${action} incidents.`);
+    $("#operator").focus();
+    return;
+  }
   try {
     const inc = await api(`/api/incidents/${id}/${action}`, {
-      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ operator: $("#operator").value.trim() }),
+      method: "POST", headers: { "Content-Type": "application/json", "X-CSRF-Token": auth.csrf || "" }, body: "{}",
     });
     upsertIncident(inc, false);
     schedule("feed");
@@ -585,6 +625,21 @@ for (const id of ["#f-robot", "#f-camera", "#f-kind", "#f-state", "#f-since"])
 const opInput = $("#operator");
 opInput.value = localStorage.getItem("fleetwatch.operator") || "";
 opInput.addEventListener("change", () => localStorage.setItem("fleetwatch.operator", opInput.value.trim()));
+$("#login-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  const secret = $("#secret").value || (auth.mode === "token" ? sessionStorage.getItem("fleetwatch.token") || "" : "");
+  localStorage.setItem("fleetwatch.operator", opInput.value.trim());
+  $("#secret").value = "";
+  login(opInput.value.trim(), secret);
+});
+$("#logout").addEventListener("click", logout);
+(async () => {
+  const m = /[#&]token=([^&]+)/.exec(location.hash);
+  if (m) history.replaceState(null, "", location.pathname + location.search); // keep the token out of history
+  await refreshSession();
+  const token = m ? decodeURIComponent(m[1]) : sessionStorage.getItem("fleetwatch.token");
+  if (!auth.operator && auth.mode === "token" && token) await login(opInput.value.trim() || "local", token, !m);
+})();
 $("[data-testid=detail-close]").addEventListener("click", closeDetail);
 $("#detail").addEventListener("click", (e) => { if (e.target.id === "detail") closeDetail(); });
 document.addEventListener("keydown", (e) => { if (e.key === "Escape" && state.selected !== null) closeDetail(); });
