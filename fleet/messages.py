@@ -188,7 +188,42 @@ def decode(data: bytes, typ: type):
         v = getattr(msg, name)
         if isinstance(v, float) and not math.isfinite(v):
             raise MessageError(f"malformed {typ.__name__} message: {name} = {v!r} is not finite")
+    for name, pose in _poses(msg):
+        why = pose_problem(pose)
+        if why:
+            raise MessageError(f"malformed {typ.__name__} message: {name} {why}")
     return msg
+
+
+MAX_COORD = 1e8  # metres: beyond any site map (UTM northings stay under 1e7), far below 1e308
+UNIT_TOLERANCE = 1e-3  # |‖q‖ − 1|: float32 round-off is ~1e-7; a zero or unnormalised quaternion is a bug
+
+
+def pose_problem(pose: Pose) -> str:
+    """Why ``pose`` cannot be used (non-finite or absurd coordinate, non-unit quaternion), or ""."""
+    p, q = pose.position, pose.orientation
+    if not all(math.isfinite(v) for v in (*p, *q)):
+        return f"has a non-finite value {pose}"
+    if any(abs(v) > MAX_COORD for v in p):
+        return f"position {p} is beyond ±{MAX_COORD:g} m"
+    norm = math.sqrt(sum(v * v for v in q))
+    if abs(norm - 1.0) > UNIT_TOLERANCE:
+        return f"orientation {q} is not a unit quaternion (norm {norm:.6g})"
+    return ""
+
+
+def _poses(msg: msgspec.Struct) -> list[tuple[str, Pose]]:
+    """The poses a message carries, named, for ``decode``'s checks."""
+    if isinstance(msg, PoseMsg):
+        return [("pose", msg.pose)]
+    if isinstance(msg, AnomalyReport):
+        return [(n, p) for n, p in (("camera_pose", msg.camera_pose), ("reference_pose", msg.reference_pose))
+                if p is not None]
+    if isinstance(msg, ReferenceQuery):
+        return [("camera_pose", msg.camera_pose)]
+    if isinstance(msg, ReferenceReply):
+        return [(f"candidates[{i}].camera_pose", k.camera_pose) for i, k in enumerate(msg.candidates)]
+    return []
 
 
 _ATT_ENC = msgspec.msgpack.Encoder()

@@ -130,6 +130,12 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
     if detectors < 1:
         raise ConfigError(f"--detectors {detectors}: expected at least 1")
     conf = router_conf(conf)
+    if monitor and importlib.util.find_spec("monitor.server") is not None:  # its settings, before anything slow
+        from monitor import auth, server
+
+        mconf = server.monitor_conf(conf)
+        if mconf["accounts"]:
+            auth.read_accounts(mconf["accounts"])
     busy = busy_ports(conf, monitor)
     if busy:  # before anything slow: name the process holding the port (often an earlier ``up``)
         raise ConfigError("; ".join(busy))

@@ -20,10 +20,35 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", help="address to serve on (default: [monitor] host)")
     parser.add_argument("--port", type=int, help="port to serve on, 0 = any free one (default: [monitor] port)")
     parser.add_argument("--db", help="SQLite database file (default: [monitor] database)")
+    parser.add_argument("--add-operator", metavar="NAME",
+                        help="add (or replace) operator NAME in the [monitor] accounts file and exit; the password "
+                             "is asked twice, or read from the first line of stdin when it is not a terminal")
+
+
+def add_operator(conf, name: str) -> int:
+    """``--add-operator NAME``: hash a password into the accounts file named by ``[monitor] accounts``."""
+    import getpass
+
+    from monitor.auth import add_account
+
+    if not conf.monitor.accounts:
+        raise ConfigError("--add-operator needs [monitor] accounts = \"FILE\" in fleet.toml (where operators live)")
+    path = conf.path(conf.monitor.accounts)
+    if sys.stdin.isatty():
+        pw = getpass.getpass(f"password for {name}: ")
+        if pw != getpass.getpass("again: "):
+            raise ConfigError("the two passwords differ")
+    else:
+        pw = sys.stdin.readline().rstrip("\r\n")
+    add_account(path, name, pw)
+    print(f"operator {name!r} saved in {path}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
     conf = common.load_config(args)
+    if args.add_operator:
+        return add_operator(conf, args.add_operator)
     m = conf.monitor
     if args.port is not None and not 0 <= args.port < 65536:
         raise ConfigError(f"--port {args.port}; expected 1..65535 (0: any free port)")
