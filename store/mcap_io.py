@@ -377,6 +377,13 @@ def _open(path: str | Path) -> IO[bytes]:
         raise McapFormatError(f"{path}: cannot open recording ({e.strerror})") from e
 
 
+def _tell(f: IO[bytes]) -> int | str:
+    try:
+        return f.tell()
+    except (OSError, ValueError):
+        return "?"
+
+
 def _iter_raw_records(path: str | Path, topic_filter) -> Iterator[tuple[str, int, bytes]]:
     """(topic, log_time, data) in log-time order; a truncated file is scanned up to its last good record."""
     from mcap.exceptions import McapError
@@ -396,9 +403,18 @@ def _iter_raw_records(path: str | Path, topic_filter) -> Iterator[tuple[str, int
             topics = [c.topic for c in summary.channels.values() if topic_filter(c.topic)]
             if not topics:
                 return
-            for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+            n = 0
+            it = reader.iter_messages(topics=topics, log_time_order=True)
+            while True:
+                try:
+                    _schema, channel, message = next(it)
+                except StopIteration:
+                    return
+                except (McapError, *_READ_ERRORS) as e:  # a damaged chunk (bit flips, bad CRC, bad lz4)
+                    raise McapFormatError(f"{path}: damaged recording near byte offset {_tell(f)} after {n} "
+                                          f"good messages ({type(e).__name__}: {e})") from e
+                n += 1
                 yield channel.topic, message.log_time, message.data
-            return
         # No summary: the writer never finished (killed) — scan what is there, in file order, then sort.
         f.seek(0)
         out: list[tuple[int, int, str, bytes]] = []
@@ -417,8 +433,9 @@ def _iter_raw_records(path: str | Path, topic_filter) -> Iterator[tuple[str, int
                         out.append((record.log_time, len(out), topic, record.data))
         except (McapError, *_READ_ERRORS) as e:
             if not header:
-                raise McapFormatError(f"{path}: not an MCAP file ({type(e).__name__}: {e})") from e
-            reason = f"truncated: {type(e).__name__} {e}".strip()
+                raise McapFormatError(f"{path}: not an MCAP file at byte offset {_tell(f)} "
+                                      f"({type(e).__name__}: {e})") from e
+            reason = f"damaged or truncated near byte offset {_tell(f)}: {type(e).__name__} {e}".strip()
         log.warning("%s: incomplete recording (%s); recovered %d messages up to the last complete chunk",
                     path, reason, len(out))
         out.sort(key=lambda t: (t[0], t[1]))

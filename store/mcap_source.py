@@ -38,6 +38,13 @@ class McapSource(Source):
         self.cameras = {cam: v for (r, cam), v in infos.items() if r == robot}
 
     def events(self) -> Iterator[Event]:
+        """The recording's events; a damaged chunk ends the pass with a ``SourceError`` naming file and offset."""
+        try:
+            yield from self._events()
+        except mcap_io.McapFormatError as e:
+            raise SourceError(f"source {self.spec!r}: {e}") from e
+
+    def _events(self) -> Iterator[Event]:
         for msg in mcap_io.read_messages(self.path, robots=[self.robot]):
             if isinstance(msg, PoseMsg):
                 yield PoseEvent(msg.stamp, msg.pose)

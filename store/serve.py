@@ -106,18 +106,23 @@ def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: 
                          f"`fleetwatch store import {path} --robot ROBOT --out RUN.mcap` and serve RUN.mcap")
     if not path.is_file():
         raise StoreError(f"clean run {path} does not exist")
-    infos = read_camera_info(path)
+    from store.mcap_io import McapFormatError
+
     poses: dict[str, list[StampedPose]] = {}
     frames: list[Frame] = []
-    for msg in read_messages(path):
-        if isinstance(msg, PoseMsg):
-            poses.setdefault(msg.robot_id, []).append(StampedPose(msg.stamp, msg.pose))
-        elif isinstance(msg, Frame):
-            frames.append(msg)
+    try:  # empty, garbage or damaged: one clear error naming the file and the byte offset
+        infos = read_camera_info(path)
+        for msg in read_messages(path):
+            if isinstance(msg, PoseMsg):
+                poses.setdefault(msg.robot_id, []).append(StampedPose(msg.stamp, msg.pose))
+            elif isinstance(msg, Frame):
+                frames.append(msg)
+    except McapFormatError as e:
+        raise StoreError(f"clean run {e}") from e
     for buf in poses.values():
         buf.sort(key=lambda p: p.stamp)
     out: list[RefFrame] = []
-    skipped = 0
+    skipped = bad = 0
     for f in frames:
         ext = infos[(f.robot_id, f.camera)][1] if (f.robot_id, f.camera) in infos else \
             _extrinsics(conf, f.robot_id, f.camera)
@@ -128,8 +133,16 @@ def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: 
         if base is None:
             skipped += 1
             continue
+        try:
+            jpeg = _to_jpeg(f)
+        except StoreError as e:  # one bad frame (a bomb, a mislabelled image) costs that frame only
+            bad += 1
+            log.warning("%s: skipping %s", path, e)
+            continue
         out.append(RefFrame(f"{path.stem}/{f.robot_id}/{f.camera}/{f.seq}", f.robot_id, f.camera, f.stamp,
-                            base.compose(ext), _to_jpeg(f), str(path)))
+                            base.compose(ext), jpeg, str(path)))
+    if bad:
+        log.warning("%s: %d frames refused (image header: over the pixel cap, mislabelled or corrupt)", path, bad)
     if skipped:
         log.warning("%s: %d frames have no base pose within %.1f s; not used as references", path, skipped,
                     max_pose_gap_s)
