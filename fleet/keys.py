@@ -71,6 +71,11 @@ def store_calibration(site: str) -> str:
     return f"{_base(site)}/store/calibration"
 
 
+def store_status(site: str) -> str:
+    """The store's periodic ``StoreStats`` (its recorder's health: a full disk shows in the monitor)."""
+    return f"{_base(site)}/store/status"
+
+
 # Wildcard selectors for subscribers.
 def robot_all(site: str, robot_id: str) -> str:
     return f"{_base(site)}/{check_chunk(robot_id, 'robot_id')}/**"

@@ -96,6 +96,28 @@ class Stats(msgspec.Struct, tag="stats"):
     schema: int = SCHEMA_VERSION
 
 
+class StoreStats(msgspec.Struct, tag="storestats"):
+    """Periodic health of the store: what it serves and whether its anomaly recorder is writing.
+
+    ``alarm`` is empty while all is well; otherwise why recording is paused (e.g. "No space left on
+    device"). Reports heard meanwhile wait in a bounded buffer (``pending``; beyond it ``dropped``) and are
+    written once the disk has room again.
+    """
+
+    stamp: float
+    keyframes: int
+    queries: int
+    errors: int
+    recording: str = ""  # the current anomaly recording file ("" when not recording)
+    reports: int = 0  # anomaly reports written
+    write_errors: int = 0
+    pending: int = 0
+    dropped: int = 0
+    alarm: str = ""
+    alarm_since: float | None = None
+    schema: int = SCHEMA_VERSION
+
+
 class ReferenceQuery(msgspec.Struct, tag="refquery"):
     """Ask the store for reference keyframes near a camera pose."""
 
@@ -128,7 +150,7 @@ class ReferenceReply(msgspec.Struct, tag="refreply"):
     schema: int = SCHEMA_VERSION
 
 
-Message = Frame | PoseMsg | AnomalyReport | Stats | ReferenceQuery | ReferenceReply
+Message = Frame | PoseMsg | AnomalyReport | Stats | StoreStats | ReferenceQuery | ReferenceReply
 
 
 class MessageError(ValueError):

@@ -204,6 +204,7 @@ class Monitor:
             self._robot(rid).counts.update(c)
         self.counters = {"reports": 0, "sightings": 0, "cannot_compare": 0, "malformed": 0, "dropped": 0,
                          "errors": 0}
+        self.store: dict[str, Any] | None = None  # the store's last StoreStats (recorder alarm)
         self.started_at = time.time()
         self._queue: queue.Queue = queue.Queue(int(conf["ingest_queue"]))
         self._stop = threading.Event()
@@ -301,6 +302,26 @@ class Monitor:
                 if cam not in r.cameras:
                     r.cameras.append(cam)
             self._dirty_robots.add(msg.robot_id)
+
+    def on_store(self, key: str, payload: bytes) -> None:
+        """The store's ``StoreStats``: a recorder alarm (full disk) goes to the pages at once."""
+        import msgspec
+
+        from fleet.messages import StoreStats, decode
+
+        try:
+            msg = decode(payload, StoreStats)
+        except Exception as e:  # noqa: BLE001
+            self._malformed(key, "store status", e)
+            return
+        d = {**msgspec.structs.asdict(msg), "received_at": time.time()}
+        d.pop("schema", None)
+        with self.lock:
+            changed = (self.store or {}).get("alarm") != d["alarm"]
+            self.store = d
+        if changed:
+            (log.warning if d["alarm"] else log.info)("store recorder: %s", d["alarm"] or "writing again")
+            self.broker.publish("status", self.status())
 
     def on_alive(self, key: str, alive: bool) -> None:
         from fleet import keys
@@ -445,7 +466,9 @@ class Monitor:
         with self.lock:
             counters = dict(self.counters)
         counters["rejected_images"] = self.builder.rejected_images
-        return {"site": self.site, "counters": counters, "incidents": self.db.count_incidents(),
+        with self.lock:
+            store = dict(self.store) if self.store else None
+        return {"site": self.site, "counters": counters, "store": store, "incidents": self.db.count_incidents(),
                 "database": self.db.path,
                 "started_at": self.started_at, "now": time.time(), "queue": self._queue.qsize(),
                 "clients": self.broker.n_clients}
@@ -1018,6 +1041,7 @@ def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
                     session.declare_subscriber(keys.all_anomalies(site), cb(mon.on_anomaly)),
                     session.declare_subscriber(keys.all_poses(site), cb(mon.on_pose)),
                     session.declare_subscriber(keys.all_stats(site), cb(mon.on_stats)),
+                    session.declare_subscriber(keys.store_status(site), cb(mon.on_store)),
                     session.liveliness().declare_subscriber(keys.all_robots_alive(site), alive_cb, history=True),
                 ]
                 http_thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},

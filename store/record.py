@@ -238,3 +238,138 @@ def write_run(path: str | Path, source: Source, robot_id: str, camera_conf: list
     log.info("wrote %s (%s) for %s: %d frames, %d poses → %s", source.spec, meta, robot_id, counts.frames,
              counts.poses, path)
     return counts
+
+
+class ResilientRecording:
+    """The store's anomaly recording, where a full (or failing) disk is an alarm, not the recorder's end.
+
+    Why: the recorder used to stop with a traceback on ENOSPC and nothing told the monitor (issue 11). Here
+    a failed write or flush (``OSError``) abandons the current file — readable up to its last complete chunk
+    — logs the error once, counts it and raises ``alarm``. Reports heard while the disk is full wait in a
+    bounded buffer (``max_pending``; beyond it the oldest are dropped and counted), together with those
+    written since the last good flush, so a report that never reached the disk is not lost either. Every
+    ``retry_s`` a new file (``…-partN.mcap``) is tried; when it opens and takes the buffer, the alarm clears.
+    Quacks like ``RunWriter`` for ``_drain`` (``write``/``flush``); one thread only.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, *, flush_s: float = 1.0,
+                 retry_s: float = 5.0, max_pending: int = 256, opener: Callable[..., Any] = RunWriter) -> None:
+        self.base = Path(path)
+        self.metadata = dict(metadata or {})
+        self.flush_s, self.retry_s, self.max_pending = flush_s, retry_s, max_pending
+        self.opener = opener
+        self.part = 0
+        self.path: Path | None = None
+        self.writer: Any = None
+        self.unflushed: list[tuple[Any, bytes | None]] = []
+        self.pending: list[tuple[Any, bytes | None]] = []
+        self.written = self.write_errors = self.dropped = 0
+        self.alarm = ""
+        self.alarm_since: float | None = None
+        self._last_flush = time.monotonic()
+        self._next_try = 0.0
+        self._open()
+        if self.writer is None:
+            log.error("anomaly recorder: cannot open %s (%s); retrying every %.0f s", self.base, self.alarm,
+                      retry_s)
+
+    def _open(self) -> bool:
+        b = self.base
+        path = b if self.part == 0 else b.with_name(f"{b.stem}-part{self.part}{b.suffix}")
+        try:
+            self.writer = self.opener(path, metadata=self.metadata, flush_s=1e9)
+        except OSError as e:
+            self._fail_open(e)
+            return False
+        self.path, self.part = path, self.part + 1
+        return True
+
+    def _fail_open(self, e: OSError) -> None:
+        self.write_errors += 1
+        self.alarm = f"cannot write anomaly recordings: {e.strerror or e}"
+        self.alarm_since = self.alarm_since or time.time()
+        self._next_try = time.monotonic() + self.retry_s
+
+    def _fail(self, e: OSError) -> None:
+        first = not self.alarm
+        self._fail_open(e)
+        self._queue(self.unflushed)
+        self.unflushed = []
+        broken, self.writer = self.writer, None
+        try:  # give the file handle back; the file stays readable up to its last complete chunk
+            f = getattr(broken, "_file", None)
+            if f is not None:
+                f.close()
+        except OSError:
+            pass
+        (log.error if first else log.debug)("anomaly recorder: %s on %s (%d errors); buffering up to %d reports "
+                                            "and retrying every %.0f s", e.strerror or e, self.path,
+                                            self.write_errors, self.max_pending, self.retry_s)
+
+    def _queue(self, items: list[tuple[Any, bytes | None]]) -> None:
+        self.pending.extend(items)
+        over = len(self.pending) - self.max_pending
+        if over > 0:
+            del self.pending[:over]
+            self.dropped += over
+
+    def _resume(self) -> None:
+        if time.monotonic() < self._next_try or not self._open():
+            return
+        backlog, self.pending = self.pending, []
+        try:
+            for msg, data in backlog:
+                self.writer.write(msg, data)
+            self.writer.flush()
+        except OSError as e:
+            self.unflushed = backlog
+            self._fail(e)
+            return
+        self.written += len(backlog)
+        log.warning("anomaly recorder: writing again to %s after %.0f s (%d buffered reports written, %d dropped)",
+                    self.path, time.time() - (self.alarm_since or time.time()), len(backlog), self.dropped)
+        self.alarm, self.alarm_since = "", None
+        self._last_flush = time.monotonic()
+
+    def write(self, msg: Any, data: bytes | None = None) -> None:
+        if self.writer is None:
+            self._queue([(msg, data)])
+            self._resume()
+            return
+        try:
+            self.writer.write(msg, data)
+        except OSError as e:
+            self.unflushed.append((msg, data))
+            self._fail(e)
+            return
+        self.unflushed.append((msg, data))
+        if time.monotonic() - self._last_flush >= self.flush_s:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.writer is None:
+            self._resume()
+            return
+        try:
+            self.writer.flush()
+        except OSError as e:
+            self._fail(e)
+            return
+        self.written += len(self.unflushed)
+        self.unflushed = []
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        self.flush()
+        if self.writer is not None:
+            try:
+                self.writer.close()
+            except OSError as e:
+                self._fail(e)
+        if self.pending:
+            log.error("anomaly recorder: %d reports could not be written (disk full at exit)", len(self.pending))
+
+    def status(self) -> dict[str, Any]:
+        return {"recording": str(self.path or ""), "reports": self.written, "write_errors": self.write_errors,
+                "pending": len(self.pending) + len(self.unflushed), "dropped": self.dropped, "alarm": self.alarm,
+                "alarm_since": self.alarm_since}

@@ -54,6 +54,7 @@ default_conf: dict[str, Any] = {
     "max_pose_gap_s": 1.0,  # no keyframe where the bracketing poses are further apart than this
     "cache": True,  # cache features / calibration next to the run files
     "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
+    "status_s": 5.0,  # StoreStats (recorder health) published this often
 }
 
 
@@ -483,8 +484,13 @@ def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event
                      ", ".join(f"{c}: {len(v)}" for c, v in store.by_camera.items()), keys.store_reference(site))
             if ready_event is not None:
                 ready_event.set()
+            status_pub = sess.declare_publisher(keys.store_status(site))
+            last_status = 0.0
             while not stop_event.wait(0.2):
-                pass
+                if time.monotonic() - last_status >= float(sconf["status_s"]):
+                    last_status = time.monotonic()
+                    _publish_status(status_pub, store, recorder)
+            status_pub.undeclare()
             qa.undeclare()
             qc.undeclare()
         finally:
@@ -496,14 +502,27 @@ def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event
     return 0
 
 
+def _publish_status(pub: Any, store: ReferenceStore, recorder: _Recorder | None) -> None:
+    """``StoreStats`` on the bus: the monitor shows the recorder's alarm (a full disk) to operators."""
+    from fleet import messages
+
+    rec = recorder.writer.status() if recorder is not None else {}
+    msg = messages.StoreStats(time.time(), len(store), store.n_queries, store.n_errors, **rec)
+    try:
+        pub.put(messages.encode(msg))
+    except Exception:  # noqa: BLE001 — health reporting never stops the store
+        log.debug("cannot publish store status", exc_info=True)
+
+
 class _Recorder:
     """``store.record.record_anomalies`` in a thread with its own writer and stop event."""
 
     def __init__(self, conf: FleetConfig, session: Any) -> None:
-        from store.mcap_io import RunWriter
+        from store.record import ResilientRecording
 
         self.path = conf.path(conf.store.root) / (time.strftime("anomalies-%Y%m%d-%H%M%S") + f"-{os.getpid()}.mcap")
-        self.writer = RunWriter(self.path, metadata={"kind": "anomalies", "site": conf.site})
+        # a full disk is an alarm (StoreStats.alarm, shown by the monitor) and recording resumes with space
+        self.writer = ResilientRecording(self.path, metadata={"kind": "anomalies", "site": conf.site})
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, args=(session, conf.site), name="store-recorder",
                                        daemon=True)

@@ -100,6 +100,11 @@ const freshIds = new Set();
 function setStatus(st) {
   state.status = st;
   $("[data-testid=site-name]").textContent = st.site ? `site ${st.site}` : "";
+  // the store's recorder alarm (e.g. a full disk): visible until the store reports it writes again
+  const alarm = st.store && st.store.alarm;
+  const box = $("#store-alarm");
+  box.hidden = !alarm;
+  box.textContent = alarm ? `store: ${alarm} — ${st.store.pending} reports waiting, ${st.store.dropped} dropped` : "";
 }
 
 // ------------------------------------------------------------------------------------------ live stream
