@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import http.cookiejar
 import json
 import math
 import queue
@@ -325,13 +326,33 @@ def get(url: str):
         return e.code, json.loads(e.read())
 
 
-def post(url: str, body: bytes = b""):
-    req = urllib.request.Request(url, data=body, method="POST", headers={"Content-Type": "application/json"})
+# the operator's session: a cookie jar and the session's CSRF token (set by ``login``)
+_JAR = http.cookiejar.CookieJar()
+_OPENER = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(_JAR))
+_CSRF: dict[str, str] = {}
+
+
+def post(url: str, body: bytes = b"", headers: dict[str, str] | None = None):
+    h = {"Content-Type": "application/json", "X-CSRF-Token": _CSRF.get("token", ""), **(headers or {})}
+    req = urllib.request.Request(url, data=body, method="POST", headers=h)
     try:
-        with urllib.request.urlopen(req, timeout=5) as r:
+        with _OPENER.open(req, timeout=5) as r:
             return r.status, json.loads(r.read())
     except urllib.error.HTTPError as e:
         return e.code, json.loads(e.read())
+
+
+def login(base: str, token: str, operator: str = "ana") -> None:
+    """Log in as ``operator`` with the monitor's one-time token (the link it prints); keeps the CSRF token."""
+    st, d = post(base + "/api/login", json.dumps({"operator": operator, "password": token}).encode())
+    assert st == 200 and d["operator"] == operator, d
+    _CSRF["token"] = d["csrf"]
+
+
+def split_url(printed: str) -> tuple[str, str]:
+    """The monitor's printed link ``http://host:port/#token=T`` → (base URL without the slash, token)."""
+    base, _, frag = printed.partition("#token=")
+    return base.rstrip("/"), frag
 
 
 def wait_for(fn, timeout: float = 5.0, what: str = "condition"):
@@ -356,7 +377,10 @@ def live(tmp_path_factory):
         th.start()
         try:
             assert ready.wait(20), "monitor did not start"
-            yield session, url.get_nowait().rstrip("/")
+            base, token = split_url(url.get_nowait())
+            assert token, "a monitor without an accounts file prints a one-time token link"
+            login(base, token)
+            yield session, base
         finally:
             stop.set()
             th.join(10)
@@ -394,13 +418,14 @@ def test_api_serves_incidents_filters_and_actions(live):
         with urllib.request.urlopen(url + f"/api/sightings/{sid}/{name}.jpg", timeout=5) as r:
             assert r.headers["Content-Type"] == "image/jpeg" and r.read(2) == b"\xff\xd8"
 
-    st, d = post(url + f"/api/incidents/{iid}/ack", b'{"operator": "ana", "note": "on my way"}')
+    # the operator is the session's ("ana"), whatever the body says
+    st, d = post(url + f"/api/incidents/{iid}/ack", b'{"operator": "mallory", "note": "on my way"}')
     assert st == 200 and d["state"] == "acknowledged"
     assert get(url + f"/api/incidents?state=acknowledged&since={t0 - 1}")[1]["incidents"][0]["id"] == iid
     assert post(url + f"/api/incidents/{iid}/ack")[0] == 409
     assert post(url + f"/api/incidents/{iid}/reopen")[1]["state"] == "open"
     acts = get(url + f"/api/incidents/{iid}")[1]["actions"]
-    assert [(a["action"], a["operator"]) for a in acts] == [("ack", "ana"), ("reopen", "")]
+    assert [(a["action"], a["operator"]) for a in acts] == [("ack", "ana"), ("reopen", "ana")]
 
 
 def test_api_errors_are_json_with_the_right_status(live):

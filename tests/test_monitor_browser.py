@@ -43,7 +43,8 @@ class MonitorProcess:
         self.proc = None
 
     def start(self) -> str:
-        """Start it; returns the page's URL (the port the monitor bound: ``[monitor] port = 0``)."""
+        """Start it; returns the page's URL (the port the monitor bound: ``[monitor] port = 0``); ``login_url``
+        is the link it prints, with its one-time operator token (no accounts file: loopback token mode)."""
         self.stop_event, ready, url = self.ctx.Event(), self.ctx.Event(), self.ctx.Queue(1)
         self.proc = self.ctx.Process(target=server.main, args=(self.conf, self.stop_event, ready),
                                      kwargs={"url_out": url}, daemon=True)
@@ -52,7 +53,8 @@ class MonitorProcess:
         while not ready.wait(0.1):
             if not self.proc.is_alive() or time.monotonic() > end:
                 raise RuntimeError(f"monitor did not start (exit code {self.proc.exitcode})")
-        page = url.get(timeout=5).rstrip("/")
+        self.login_url = url.get(timeout=5)
+        page = self.login_url.partition("#")[0].rstrip("/")
         # a restart serves the same page (the browser reconnects to it): keep the port it bound
         port = int(page.rsplit(":", 1)[1])
         self.conf = msgspec.structs.replace(self.conf, monitor=msgspec.structs.replace(self.conf.monitor, port=port))
@@ -111,8 +113,10 @@ def page(browser, fleet):
     pg = ctx.new_page()
     errors: list[str] = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.goto(fleet["url"])
+    pg.goto(fleet["monitor"].login_url)  # the printed link: the page logs in with its token by itself
     expect(pg.get_by_test_id("conn-status")).to_have_attribute("data-state", "open", timeout=10_000)
+    expect(pg.get_by_test_id("whoami")).to_have_text("local", timeout=5_000)
+    assert "token" not in pg.url  # the token leaves the address bar (and the history)
     yield pg
     ctx.close()
     assert not errors, f"JavaScript errors on the page: {errors}"
@@ -230,8 +234,11 @@ def test_acknowledge_survives_a_monitor_restart(page, fleet):
     card = page.locator("[data-testid=incident-card][data-kind=added]")
     expect(card).to_have_count(1, timeout=5_000)
     iid = card.get_attribute("data-incident-id")
+    # log out, then in again under a name: the operator recorded is the session's
+    page.get_by_test_id("logout").click()
     page.get_by_test_id("operator").fill("ana")
     page.get_by_test_id("operator").press("Enter")
+    expect(page.get_by_test_id("whoami")).to_have_text("ana")
     card.get_by_test_id("btn-ack").click()
     expect(card.get_by_test_id("incident-state")).to_have_text("acknowledged")
     expect(card.get_by_test_id("btn-ack")).to_be_hidden()
