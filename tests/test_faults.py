@@ -335,12 +335,13 @@ def test_the_monitor_serves_only_real_jpegs(tmp_path):
 
 # ------------------------------------------------------------------------------------------ lifecycle
 CHILDREN_SCRIPT = """
-import sys, time
+import os, sys, time
 sys.path.insert(0, {root!r})
 from fleetwatch import procs
 
 def sleeper(stop_event=None):
-    while not stop_event.wait(0.01):  # mostly inside the event's lock: where a handler's set() deadlocked
+    open(os.path.join({root_dir!r}, f"ready-{{os.getpid()}}"), "w").close()  # handlers are installed by now
+    while not stop_event.wait(5):  # inside the event's condition: where a handler's set() deadlocked
         pass
 
 if __name__ == "__main__":
@@ -360,12 +361,13 @@ def alive(pid: int) -> bool:
 @contextlib.contextmanager
 def children(tmp_path: Path, n: int):
     script = tmp_path / "children.py"
-    script.write_text(CHILDREN_SCRIPT.format(root=str(ROOT), n=n))
+    script.write_text(CHILDREN_SCRIPT.format(root=str(ROOT), n=n, root_dir=str(tmp_path)))
     p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     pids: list[int] = []
     try:
         pids = [int(x) for x in p.stdout.readline().split()]
         assert len(pids) == n
+        wait_until(lambda: all((tmp_path / f"ready-{pid}").exists() for pid in pids), 30, "children to start")
         yield p, pids
     finally:
         for pid in pids:
@@ -377,7 +379,6 @@ def children(tmp_path: Path, n: int):
 
 def test_children_exit_on_sigterm_and_sigint(tmp_path):
     with children(tmp_path, 6) as (_parent, pids):
-        time.sleep(0.5)
         for i, pid in enumerate(pids):
             os.kill(pid, signal.SIGTERM if i % 2 == 0 else signal.SIGINT)
         wait_until(lambda: not any(alive(pid) for pid in pids), 10, "all 6 children to exit")
@@ -385,7 +386,6 @@ def test_children_exit_on_sigterm_and_sigint(tmp_path):
 
 def test_kill_9_of_the_parent_leaves_no_child(tmp_path):
     with children(tmp_path, 3) as (parent, pids):
-        time.sleep(0.5)
         assert all(alive(pid) for pid in pids)
         parent.kill()  # SIGKILL: no handler, no cleanup in the parent
         parent.wait(5)
