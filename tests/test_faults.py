@@ -268,7 +268,7 @@ def test_a_huge_or_odd_id_is_a_clear_404(tmp_path):
 
 
 def test_half_open_connections_do_not_starve_a_real_client(tmp_path):
-    with running_monitor(tmp_path, overrides={"request_timeout_s": 1.5}) as (_s, _h, port, _t):
+    with running_monitor(tmp_path, overrides={"request_timeout_s": 2.0}) as (_s, _h, port, _t):
         idle = []
         try:
             for i in range(300):
@@ -280,7 +280,8 @@ def test_half_open_connections_do_not_starve_a_real_client(tmp_path):
             for _ in range(5):
                 st, _, _ = request(port, "GET", "/api/status", timeout=3)
                 assert st == 200
-            assert time.monotonic() - t0 < 3.0, "a real client waited behind silent connections"
+            # (a thread per connection, even a pool of 80, makes this wait for the silent ones' timeouts: ≥ 2 s)
+            assert time.monotonic() - t0 < 1.0, "a real client waited behind silent connections"
             # the silent ones are closed once their read timeout passes
             time.sleep(2.5)
             idle[1].settimeout(2)
