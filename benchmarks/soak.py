@@ -234,8 +234,9 @@ database = "monitor.sqlite"
                     results["restarts"].append({"at_min": round((killed - t0) / 60, 2), "survived": ok,
                                                 "frames_back_s": back["frames"], "reports_back_s": back["reports"],
                                                 "dead": dead})
-                    print(f"  router restarted: frames back after {back['frames']} s, reports after "
-                          f"{back['reports']} s, dead children: {dead or 'none'}", flush=True)
+                    fmt = {k: "never" if v is None else f"{v:.1f} s" for k, v in back.items()}
+                    print(f"  router restarted: frames back after {fmt['frames']}, reports after {fmt['reports']}, "
+                          f"dead children: {dead or 'none'}", flush=True)
                 dead = [p.name for p, _ in children if not p.is_alive()]
                 if dead:
                     print(f"  children died: {dead}", flush=True)
