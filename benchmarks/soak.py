@@ -198,11 +198,13 @@ database = "monitor.sqlite"
             end = t0 + args.minutes * 60
             kill_at = [t0 + (k + 1) * (end - t0) / (args.kills + 1) for k in range(args.kills)]
             next_rss = t0
+            kills: list[float] = []
             names = ["router", *[p.name for p, _ in children]]
             print("minute  " + "  ".join(f"{n:>11}" for n in names) + "   frames  reports", flush=True)
-            while time.monotonic() < end:
+            while True:
                 now = time.monotonic()
-                if now >= next_rss:
+                last_row = now >= end
+                if now >= next_rss or last_row:
                     pids = [router.pid, *[p.pid for p, _ in children]]
                     row = [rss_mb(pid) for pid in pids]
                     minute = round((now - t0) / 60, 1)
@@ -212,11 +214,14 @@ database = "monitor.sqlite"
                     print(f"{(now - t0) / 60:6.1f}  " + "  ".join(f"{v:11.0f}" if v else f"{'dead':>11}" for v in row)
                           + f"  {nf:7d}  {nr:7d}", flush=True)
                     next_rss += 60
+                if last_row:
+                    break
                 if kill_at and now >= kill_at[0]:
                     kill_at.pop(0)
                     router.send_signal(signal.SIGKILL)
                     router.wait(10)
                     killed = time.monotonic()
+                    kills.append(killed)
                     print(f"  router killed (-9) at {(killed - t0) / 60:.1f} min; down {args.down_s:.0f} s", flush=True)
                     time.sleep(args.down_s)
                     router = start_router(ep)
@@ -250,13 +255,15 @@ database = "monitor.sqlite"
             cutoff = time.monotonic() - 15
             settled = {k for k, t in counter.frames.items() if t < cutoff}
             lost = sorted(settled - counter.reports)
+            near = sum(any(abs(counter.frames[k] - t) < 15 for t in kills) for k in lost)
             stats = dict(counter.stats)
         drops = sum(s["drops"] for s in stats.values())
         results.update(frames=len(counter.frames), reports=len(counter.reports), settled_frames=len(settled),
-                       lost=len(lost), detector_drops=drops, detector_stats=stats,
+                       lost=len(lost), lost_within_15s_of_a_kill=near, detector_drops=drops, detector_stats=stats,
                        restarts_survived=sum(r["survived"] for r in results["restarts"]))
         print(f"frames seen {len(counter.frames)}, reports {len(counter.reports)}; of {len(settled)} frames older "
-              f"than 15 s, {len(lost)} got no report (detector drops by its newest-frame policy: {drops})")
+              f"than 15 s, {len(lost)} got no report ({near} of them within 15 s of a router kill; detector drops "
+              f"by its newest-frame policy: {drops})")
         print(f"restarts survived: {results['restarts_survived']}/{len(results['restarts'])}")
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=1))

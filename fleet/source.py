@@ -148,7 +148,10 @@ def make_frame(ev: ImageEvent, robot_id: str, camera: str, seq: int, stamp: floa
     """The wire ``Frame`` of an image event; already-encoded data in the wanted encoding is passed as is,
     so the detector sees the robot's own bytes (``ValueError`` for an image that cannot be encoded)."""
     if ev.data is not None and ev.encoding == encoding:
-        frame = Frame(robot_id, camera, stamp, seq, ev.encoding, ev.width, ev.height, ev.data)
+        w, h = ev.width, ev.height
+        if (w <= 0 or h <= 0) and encoding != "raw":  # size unknown to the source: read from the header
+            w, h = images.check(ev.data, encoding)
+        frame = Frame(robot_id, camera, stamp, seq, ev.encoding, w, h, ev.data)
         images.check_frame(frame)  # header only: a bomb in a bag is refused here, never published
         return frame
     img = ev.bgr()

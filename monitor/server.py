@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import errno
+import io
 import json
 import logging
 import math
@@ -496,6 +497,28 @@ def _parse_time(name: str, value: str) -> float:
     return dt.timestamp()
 
 
+class _DeadlineReader(io.RawIOBase):
+    """A socket reader that gives up once ``deadline`` passes, however the bytes trickle in."""
+
+    def __init__(self, raw: Any, sock: socket.socket, deadline: float) -> None:
+        super().__init__()
+        self._raw, self._sock, self._deadline = raw, sock, deadline
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        left = self._deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("the request did not arrive within request_timeout_s")
+        self._sock.settimeout(left)
+        return self._raw.readinto(b)
+
+    def close(self) -> None:
+        self._raw.close()
+        super().close()
+
+
 MAX_ID = 2 ** 63 - 1  # SQLite's INTEGER: a larger id cannot exist (and would overflow the driver)
 COOKIE = "fw_session"
 
@@ -540,8 +563,13 @@ def make_handler(mon: Monitor, auth: Any = None) -> type[BaseHTTPRequestHandler]
             log.debug("%s %s", self.address_string(), fmt % args)
 
         def handle(self) -> None:
-            """One request per turn: a kept-alive connection then waits in the server's selector, not in a thread."""
+            """One request per turn: a kept-alive connection then waits in the server's selector, not in a thread.
+
+            The whole request (line, headers, body) must arrive within ``request_timeout_s``, so a client that
+            trickles a byte at a time (slowloris) holds a worker no longer than a silent one.
+            """
             self.close_connection = True
+            self.rfile = _DeadlineReader(self.rfile, self.connection, time.monotonic() + self.timeout)
             self.handle_one_request()
 
         # ---------------------------------------------------------- responses

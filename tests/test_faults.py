@@ -259,7 +259,8 @@ def test_cross_site_requests_and_foreign_hosts_are_refused(tmp_path):
 def test_a_huge_or_odd_id_is_a_clear_404(tmp_path):
     with running_monitor(tmp_path) as (_session, _host, port, token):
         cookie, csrf, _ = login(port, "ana", token)
-        for path in (f"/api/incidents/{10 ** 23}", f"/api/sightings/{10 ** 23}/query.jpg", "/api/incidents/%C2%B2", "/api/incidents/-1"):
+        for path in (f"/api/incidents/{10 ** 23}", f"/api/sightings/{10 ** 23}/query.jpg", "/api/incidents/%C2%B2",
+                     "/api/incidents/-1"):
             st, _, d = request(port, "GET", path)
             assert st == 404 and "2^63" in d["error"] and "internal" not in d["error"], (path, d)
         st, _, d = request(port, "POST", f"/api/incidents/{10 ** 23}/ack", b"{}", {"Cookie": cookie,
@@ -286,6 +287,20 @@ def test_half_open_connections_do_not_starve_a_real_client(tmp_path):
             time.sleep(2.5)
             idle[1].settimeout(2)
             assert idle[1].recv(10) == b""
+            # a slowloris that keeps trickling bytes is cut off at the same deadline
+            slow = socket.create_connection(("127.0.0.1", port), timeout=5)
+            idle.append(slow)
+            t0 = time.monotonic()
+            with contextlib.suppress(OSError):
+                for ch in b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 40:
+                    slow.sendall(bytes([ch]))
+                    time.sleep(0.1)
+            slow.settimeout(3)
+            try:
+                closed = slow.recv(10) == b""
+            except ConnectionResetError:
+                closed = True
+            assert closed and time.monotonic() - t0 < 5.0
         finally:
             for s in idle:
                 s.close()
