@@ -250,11 +250,12 @@ def test_agent_republishes_a_recording_as_its_own_robot(fleet, tmp_path):
 
     conf, _, session = fleet
     path = tmp_path / "other.mcap"
+    jpegs = [cv2.imencode(".jpg", np.full((H, W, 3), 40 * i, np.uint8))[1].tobytes() for i in range(2)]
     with RunWriter(path) as w:
         for i in range(8):
             w.write_pose(PoseMsg("r7", 5.0 + i * 0.05, i, Pose((float(i), 0.0, 0.0))))
         for i in range(2):
-            w.write_frame(Frame("r7", "front", 5.01 + i * 0.2, i, "jpeg", W, H, b"\xff\xd8" + bytes([i]) * 100))
+            w.write_frame(Frame("r7", "front", 5.01 + i * 0.2, i, "jpeg", W, H, jpegs[i]))
     got = Collector()
     sub = session.declare_subscriber(keys.robot_all(conf.site, "r1"), got)
     try:
@@ -265,7 +266,7 @@ def test_agent_republishes_a_recording_as_its_own_robot(fleet, tmp_path):
         sub.undeclare()
     assert (counts.frames, counts.poses) == (2, 8) and len(got.samples) == 10
     frames = [messages.decode(d, Frame) for _, d, _, _ in got.of("image")]
-    assert [f.data for f in frames] == [b"\xff\xd8" + bytes([i]) * 100 for i in range(2)]  # passed through
+    assert [f.data for f in frames] == jpegs  # passed through (header checked, not re-encoded)
     assert all(f.robot_id == "r1" for f in frames)
     poses = [messages.decode(d, PoseMsg) for _, d, _, _ in got.of("pose")]
     assert [p.pose.position[0] for p in poses] == [float(i) for i in range(8)]

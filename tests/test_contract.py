@@ -113,9 +113,9 @@ def test_frame_and_image_convert_one_way_with_clear_errors():
                          "jpeg").shape == (12, 16, 3)
     with pytest.raises(images.ImageError, match="not 16×13×3"):
         images.frame_image(messages.Frame("r1", "front", 0.0, 0, "raw", 16, 13, img.tobytes()))
-    with pytest.raises(images.ImageError, match="frame says 20×12 but the image is 16×12"):
+    with pytest.raises(images.ImageRejected, match="header says 16×12, expected 20×12"):  # before decoding
         images.frame_image(messages.Frame("r1", "front", 0.0, 0, "png", 20, 12, images.encode(img, "png")))
-    with pytest.raises(images.ImageError, match="does not decode"):
+    with pytest.raises(images.ImageError, match="JPEG data is corrupt"):
         images.decode(b"\xff\xd8 not a jpeg", "jpeg")
     with pytest.raises(images.ImageError, match="BGR uint8"):
         images.encode(img[:, :, 0], "jpeg")

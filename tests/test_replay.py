@@ -36,11 +36,17 @@ def write_config(root: Path, endpoint: str) -> Path:
     return path
 
 
+def _jpeg(i: int, size: tuple[int, int] = (160, 120)) -> bytes:
+    from fleet import images
+
+    return images.encode(np.full((size[1], size[0], 3), (i * 17) % 256, np.uint8), "jpeg")
+
+
 def run_messages(seconds: float = 1.5, frame_hz: float = 5.0, pose_hz: float = 10.0) -> list:
     out: list = [PoseMsg("r1", 50.0 + i / pose_hz, i, Pose((0.1 * i, 0.0, 0.0)))
                  for i in range(int(seconds * pose_hz))]
-    out += [Frame("r1", "front", 50.0 + i / frame_hz + 0.01, i, "jpeg", 160, 120, bytes([i]) * 4000)
-            for i in range(int(seconds * frame_hz))]
+    out += [Frame("r1", "front", 50.0 + i / frame_hz + 0.01, i, "jpeg", 160, 120, _jpeg(i))  # real JPEGs: the
+            for i in range(int(seconds * frame_hz))]                                          # recorder checks headers
     return sorted(out, key=lambda m: m.stamp)
 
 
@@ -289,7 +295,7 @@ def test_record_anomalies_writes_reports_with_annotations(fleet, tmp_path):
     report = messages.AnomalyReport(
         "r1", "front", 50.2, 1, "det0",
         Report("ok", regions=[Region(kind="added", source="cluster", bbox=(5, 6, 40, 50), score=0.8)]),
-        query_jpeg=b"\xff\xd8q")
+        query_jpeg=_jpeg(1))
     stop = threading.Event()
     with client(conf) as c, mcap_io.RunWriter(out) as writer:
         counts: dict = {}
