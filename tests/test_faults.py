@@ -339,14 +339,19 @@ def test_the_monitor_serves_only_real_jpegs(tmp_path):
     with running_monitor(tmp_path) as (session, _h, port, _t):
         one_incident(session, port)
         sid = request(port, "GET", "/api/incidents")[2]["incidents"][0]["best"]["sighting_id"]
-        st, h, _ = request(port, "GET", f"/api/sightings/{sid}/frame.jpg")
-        assert st == 200 and h["content-type"] == "image/jpeg" and h["x-content-type-options"] == "nosniff"
+        st, h, d = request(port, "GET", f"/api/sightings/{sid}/frame.jpg")
+        assert st == 200 and h["content-type"] == "image/jpeg" and h["x-content-type-options"] == "nosniff", (st, d)
         import sqlite3
 
-        with sqlite3.connect(tmp_path / "m.sqlite") as c:
-            c.execute("UPDATE frames SET query_jpeg=?", (images.encode(small_image(), "png"),))
+        c = sqlite3.connect(tmp_path / "m.sqlite", timeout=10)
+        try:
+            with c:
+                n = c.execute("UPDATE frames SET query_jpeg=?", (images.encode(small_image(), "png"),)).rowcount
+        finally:
+            c.close()
+        assert n >= 1
         st, h, d = request(port, "GET", f"/api/sightings/{sid}/frame.jpg")
-        assert st == 404 and "not a JPEG" in d["error"]
+        assert st == 404 and "not a JPEG" in d["error"], (st, h, d)
 
 
 # ------------------------------------------------------------------------------------------ lifecycle
