@@ -203,10 +203,18 @@ def login(port: int, operator: str, secret: str) -> tuple[str, str, dict]:
 
 
 def one_incident(session, port: int) -> int:
+    """Publish a report until the monitor has made an incident of it (its subscription may take a moment to
+    reach the router after start-up; repeats merge into the same incident)."""
     rep = syn.make_report("r1", "front", 1, time.time(), syn.base_pose(0, 0, 0), [syn.Box(3.0, 0.0)])
-    session.put(keys.anomalies(SITE, "r1", "front"), messages.encode(rep))
-    got = wait_until(lambda: request(port, "GET", "/api/incidents")[2]["incidents"], 5, "an incident")
-    return got[0]["id"]
+    data = messages.encode(rep)
+    end = time.monotonic() + 10
+    while time.monotonic() < end:
+        session.put(keys.anomalies(SITE, "r1", "front"), data)
+        got = request(port, "GET", "/api/incidents")[2]["incidents"]
+        if got:
+            return got[0]["id"]
+        time.sleep(0.3)
+    raise AssertionError("no incident 10 s after publishing a report")
 
 
 def test_state_changes_need_an_operator_session_with_csrf(tmp_path):
