@@ -171,6 +171,16 @@ class Trace:
     eps: float | None = None
 
 
+def resolve_conf(preset: str, conf: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``preset``'s settings with ``conf`` merged in and checked, building no backend: cheap enough to run
+    before anything slow starts (``fleetwatch up`` does, so a typo is not found after minutes of start-up)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (valid: {', '.join(PRESETS)})")
+    out = merge_conf(merge_conf(DEFAULT_CONF, PRESETS[preset], f"preset {preset!r}"), conf, "pipeline")
+    _check_conf(out)
+    return out
+
+
 def _check_conf(c: dict[str, Any]) -> None:
     def need(ok: bool, key: str, what: str) -> None:
         if not ok:

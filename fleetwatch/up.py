@@ -136,6 +136,7 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
         mconf = server.monitor_conf(conf)
         if mconf["accounts"]:
             auth.read_accounts(mconf["accounts"])
+    check_detector_conf(conf)
     busy = busy_ports(conf, monitor)
     if busy:  # before anything slow: name the process holding the port (often an earlier ``up``)
         raise ConfigError("; ".join(busy))
@@ -215,6 +216,16 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
         print(f"stopped ({reason}): {printer.reports} reports, {printer.anomalous} with anomalies; "
               f"children exited {dict(zip([p.name for p, _ in order], codes, strict=True))}", file=out, flush=True)
     return 0 if reason in ("stopped", "duration") else 1
+
+
+def check_detector_conf(conf: FleetConfig) -> None:
+    """Backend name, preset and ``[detector.pipeline]`` settings, checked without loading any model
+    (the store would otherwise find a typo only after simulating the clean run)."""
+    from detector.features import backend_spec
+    from detector.pipeline import resolve_conf
+
+    backend_spec(conf.detector.backend)
+    resolve_conf(conf.detector.preset, conf.detector.pipeline or None)
 
 
 def busy_ports(conf: FleetConfig, monitor: bool = True) -> list[str]:

@@ -472,17 +472,22 @@ def test_bad_monitor_settings_name_the_key(setting, key):
         server.monitor_conf(conf)
 
 
-def test_up_refuses_a_bad_setting_before_anything_slow(tmp_path, capsys):
+@pytest.mark.parametrize("old, new, key", [
+    ('database = "runs/monitor.sqlite"', 'database = "runs/monitor.sqlite"\nsettings = { ingest_queue = "abc" }',
+     "ingest_queue"),
+    ('backend = "xfeat-lighterglue"', 'backend = "xfeat-lightglue"', "unknown backend"),
+    ('preset = "default"', 'preset = "default"\npipeline = { min_matchez = 3 }', "min_matchez"),
+])
+def test_up_refuses_a_bad_setting_before_anything_slow(old, new, key, tmp_path, capsys):
     from fleetwatch import cli
 
-    (tmp_path / "fleet.toml").write_text(BASE.replace('database = "runs/monitor.sqlite"',
-                                                      'database = "runs/monitor.sqlite"\nsettings = { ingest_queue '
-                                                      '= "abc" }').replace("port = 8765", "port = 0")
-                                         .replace("127.0.0.1:7447", "127.0.0.1:0"))
+    assert old in BASE
+    text = BASE.replace(old, new).replace("port = 8765", "port = 0").replace("127.0.0.1:7447", "127.0.0.1:0")
+    (tmp_path / "fleet.toml").write_text(text)
     t0 = time.monotonic()
     assert cli.main(["up", "--config", str(tmp_path / "fleet.toml")]) == 2
     assert time.monotonic() - t0 < 10
-    assert "ingest_queue" in capsys.readouterr().err
+    assert key in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()  # no clean run simulated
 
 
