@@ -162,7 +162,7 @@ def test_bad_input_is_counted_reported_and_survived(fleet, collect):
     reps = wait_reports(col, 4)
     reasons = [r.report.reason for r in reps]
     assert "no pose received yet" in reasons[0]
-    assert any("does not decode" in x for x in reasons)
+    assert any("corrupt image: JPEG data is corrupt" in x for x in reasons)  # seen in its header, not decoded
     assert any("no reference within" in x for x in reasons)
     assert reps[-1].report.status == "ok"
     st = svc.stats["r1"]
