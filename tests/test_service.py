@@ -170,6 +170,35 @@ def test_bad_input_is_counted_reported_and_survived(fleet, collect):
     robot.close()
 
 
+def test_a_decompression_bomb_or_a_foreign_size_is_refused_from_its_header(fleet, collect):
+    """Issue 11: a 16000×12000 PNG (560 KB) was a 6 GB allocation in the service. Now its header is read
+    first: a cannot-compare report naming the pixel cap, counted, and the next good frame is served."""
+    from test_faults import png_bomb
+
+    conf, client, start = fleet
+    svc = start()
+    col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
+    robot = Robot(client, conf)
+    for i in range(41):
+        robot.pose(100.0 + i / 20.0, 0.5 * i / 20.0)
+    data = png_bomb(16000, 12000)
+    t0 = time.monotonic()
+    # honest about its size: refused against the camera's intrinsics (320×240) ...
+    robot.img_pub.put(messages.encode(messages.Frame("r1", "front", 101.0, 50, "png", 16000, 12000, data)))
+    wait_reports(col, 1)  # (one at a time: the service keeps only the newest waiting frame)
+    # ... lying about it: refused from its PNG header, over the pixel cap
+    robot.img_pub.put(messages.encode(messages.Frame("r1", "front", 101.1, 51, "png", 320, 240, data)))
+    reps = wait_reports(col, 2)
+    assert time.monotonic() - t0 < 10
+    assert all(r.report.status == "cannot_compare" and "rejected image" in r.report.reason for r in reps)
+    assert "intrinsics are 320×240" in reps[0].report.reason and "pixel cap" in reps[1].report.reason
+    robot.frame(101.5, view(0.75))  # and a good one still works
+    reps = wait_reports(col, 3)
+    assert reps[-1].report.status == "ok"
+    assert svc.stats["r1"].cannot_compare == 2
+    robot.close()
+
+
 def test_flood_keeps_memory_bounded_and_counts_drops(fleet, collect):
     conf, client, start = fleet
     svc = start(factory=slow_pipeline)  # 0.2 s per comparison
