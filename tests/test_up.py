@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from conftest import wait_until
@@ -69,6 +71,66 @@ def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_conf
             break
         time.sleep(0.25)
     assert left == "", f"children left behind: {left}"
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (children of children too), from /proc."""
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = [int(c) for c in (task / "children").read_text().split()]
+            except OSError:
+                continue
+            todo += [k for k in kids if k not in out]
+            out.update(kids)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] not in ("Z", "X")
+    except OSError:
+        return False
+
+
+def test_kill_9_of_up_leaves_no_process_behind_and_a_new_up_can_start(up_config):
+    """Issue 11: kill -9 of ``fleetwatch up`` left 4 orphans holding the monitor port; now its children die
+    with it (parent-death signal + parent sentinel), and the port is free for the next ``up``."""
+    p = subprocess.Popen([sys.executable, "-m", "fleetwatch", "up", "--config", str(up_config)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines: list[str] = []
+    up = threading.Event()
+
+    def read() -> None:
+        for line in p.stdout:
+            lines.append(line)
+            if line.startswith("robots:"):
+                up.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    kids: set[int] = set()
+    try:
+        assert up.wait(90), "the fleet did not come up:\n" + "".join(lines[-40:])
+        kids = _descendants(p.pid)
+        assert len(kids) >= 5, kids  # store, detector, monitor, 2 agents (+ multiprocessing's tracker)
+        port = int(re.search(r"monitor: http://127\.0\.0\.1:(\d+)/", "".join(lines)).group(1))
+        p.kill()  # SIGKILL: the parent runs no cleanup at all
+        p.wait(10)
+        wait_until(lambda: not any(_alive(k) for k in kids), 30, "the children of a killed `up` to exit")
+        import socket
+
+        with socket.socket() as s:  # the monitor's port is free again
+            s.bind(("127.0.0.1", port))
+    finally:
+        for k in kids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(k, signal.SIGKILL)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
 
 
 def test_up_config_errors_exit_non_zero(tmp_path):
