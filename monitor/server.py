@@ -312,8 +312,10 @@ class Monitor:
 
         try:
             msg = decode(payload, StoreStats)
-        except Exception as e:  # noqa: BLE001
-            self._malformed(key, "store status", e)
+        except Exception as e:  # noqa: BLE001 — counted, not attributed to a robot (the key names none)
+            self._warn("malformed-store", "malformed store status on %s: %s", key, e)
+            with self.lock:
+                self.counters["malformed"] += 1
             return
         d = {**msgspec.structs.asdict(msg), "received_at": time.time()}
         d.pop("schema", None)

@@ -622,6 +622,8 @@ def test_a_full_disk_is_a_visible_alarm_and_recording_resumes(tmp_path, monkeypa
         mon.on_store(keys.store_status(SITE), pub.sent)
         shown = mon.status()["store"]
         assert "No space left" in shown["alarm"] and shown["pending"] == 3 and shown["queries"] == 7
+        mon.on_store(keys.store_status(SITE), b"garbage")  # counted, the last good status kept, no phantom robot
+        assert mon.counters["malformed"] == 1 and mon.status()["store"]["alarm"] and not mon.robots
     disk.full = False
     rec.flush()  # space is back: the buffered reports are written to a new part
     st = rec.status()
