@@ -126,7 +126,29 @@ def _child_entry(target: Callable[..., Any], args: tuple, kwargs: dict, stop_eve
     _set_parent_death_signal(signal.SIGTERM)
     if parent_pid is not None and os.getppid() != parent_pid:  # it died before prctl took effect
         begin_stop("parent process died before start-up")
-    target(*args, stop_event=stop_event, **kwargs)
+    try:
+        target(*args, stop_event=stop_event, **kwargs)
+    except Exception as e:
+        if not clear_error(e):
+            raise
+        log.error("%s: %s", name, e)  # the message says it all (file, key, offset): no traceback
+        sys.exit(1)
+
+
+# errors whose message names the problem (a file and offset, a config key, a port): logged without a traceback
+_CLEAR_ERRORS = (("fleet.conf", "ConfigError"), ("fleet.bus", "BusError"), ("fleet.source", "SourceError"),
+                 ("store.serve", "StoreError"), ("store.mcap_io", "McapFormatError"),
+                 ("monitor.server", "MonitorError"), ("monitor.db", "DatabaseError"))
+
+
+def clear_error(e: BaseException) -> bool:
+    """True for fleetwatch's own input errors (their message is the diagnosis); only already-imported
+    modules are looked at — an error of a module never imported cannot have been raised."""
+    for module, name in _CLEAR_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if isinstance(cls, type) and isinstance(e, cls):
+            return True
+    return False
 
 
 def spawn(target: Callable[..., Any], *args: Any, name: str, stop_event: Any = None,

@@ -557,6 +557,22 @@ def test_corrupt_mcap_is_a_clear_error_naming_file_and_offset(kind, command, mca
     assert str(path) in err and "offset" in err and "Traceback" not in err, err
 
 
+def test_up_with_a_corrupt_clean_run_stops_with_a_clear_error(mcaps, tmp_path, write_fleet):
+    """The store child of ``fleetwatch up`` reports the damaged file and offset and the fleet stops (no traceback)."""
+    import shutil
+
+    write_fleet("tcp/127.0.0.1:0", ["r1"], detector='backend = "orb"\ndelta = 0.2', store='runs = ["clean.mcap"]',
+                extra=f'[monitor]\nport = 0\ndatabase = "{tmp_path / "m.sqlite"}"')
+    (tmp_path / "runs").mkdir()
+    shutil.copy(mcaps["flipped"], tmp_path / "runs" / "clean.mcap")
+    r = subprocess.run([sys.executable, "-m", "fleetwatch", "up", "--config", str(tmp_path / "fleet.toml")],
+                       capture_output=True, text=True, timeout=120)
+    out = r.stdout + r.stderr
+    assert r.returncode == 1, out
+    assert "clean.mcap: damaged recording near byte offset" in out and "store exited with code 1" in out, out
+    assert "Traceback" not in out, out
+
+
 def test_a_good_run_still_reads(mcaps):
     from store import mcap_io
 
