@@ -280,3 +280,22 @@ def test_robot_whose_agent_stops_shows_lost(page, fleet):
     expect(r2.get_by_test_id("robot-status")).to_have_text("lost")
     expect(r1).to_have_attribute("data-status", "alive")
     shot(page, "monitor-robot-lost.png")
+
+
+def test_a_full_disk_at_the_store_shows_as_an_alarm_until_it_clears(page, fleet):
+    s = fleet["session"]
+    banner = page.get_by_test_id("store-alarm")
+    expect(banner).to_be_hidden()
+
+    def status(alarm: str, pending: int) -> None:
+        s.put(keys.store_status(SITE), messages.encode(messages.StoreStats(
+            time.time(), 10, 5, 0, recording="runs/anomalies.mcap", reports=3, write_errors=int(bool(alarm)),
+            pending=pending, alarm=alarm)))
+
+    status("cannot write anomaly recordings: No space left on device", 4)
+    expect(banner).to_be_visible(timeout=5_000)
+    expect(banner).to_contain_text("No space left on device")
+    expect(banner).to_contain_text("4 reports waiting")
+    shot(page, "monitor-store-alarm.png")
+    status("", 0)  # space is back: the store writes again
+    expect(banner).to_be_hidden(timeout=5_000)
