@@ -61,6 +61,7 @@ class AgentCounts:
     skipped: int = 0  # frames not sent: throttled to the camera's rate, or undecodable
     errors: int = 0  # puts that raised
     rejected: int = 0  # frames refused from their header (over the pixel cap, mislabelled): also in skipped
+    bad_poses: int = 0  # poses with a non-finite value or a non-unit quaternion: also in skipped
 
 
 def check_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -219,6 +220,13 @@ def _publish(src: Source, robot: RobotConf, aconf: dict[str, Any], pose_pub: Any
             lagging = delay < -1.0
             stamp = wall0 + t / scale if restamp else ev.stamp
             if isinstance(ev, PoseEvent):
+                why = messages.pose_problem(ev.pose)
+                if why:  # every receiver would refuse it: say so here, once per kind, and skip it
+                    counts.skipped += 1
+                    if counts.bad_poses == 0:
+                        log.warning("agent %s: skipping a pose that %s (source %s; counted)", robot_id, why, src.spec)
+                    counts.bad_poses += 1
+                    continue
                 msg = PoseMsg(robot_id, stamp, pose_seq, ev.pose)
                 if _put(pose_pub, messages.encode(msg), pose_seq, robot_id, counts):
                     counts.poses += 1

@@ -510,6 +510,24 @@ def test_bad_poses_are_rejected_at_decode_and_counted(pose, why, tmp_path):
         assert mon.robots["r1"].pose is not None
 
 
+def test_an_agent_skips_and_counts_poses_no_receiver_would_accept(router, write_fleet):
+    from agents import agent
+    from fleet.source import PoseEvent, Source
+
+    class Poses(Source):
+        live = False
+
+        def events(self):
+            yield PoseEvent(1.0, Pose())
+            yield PoseEvent(1.1, Pose(orientation=(0.0, 0.0, 0.0, 0.0)))
+            yield PoseEvent(1.2, Pose((1e308, 0.0, 0.0)))
+            yield PoseEvent(1.3, Pose((1.0, 0.0, 0.0)))
+
+    conf = write_fleet(router.endpoint, ["r1"])
+    counts = agent.main(conf, "r1", Poses("test:poses"), agent_conf={"rate_scale": 100.0, "wait_subscribers_s": 0})
+    assert (counts.poses, counts.bad_poses) == (2, 2)
+
+
 # ------------------------------------------------------------------------------------------ corrupt MCAP
 @pytest.fixture(scope="module")
 def mcaps(tmp_path_factory) -> dict[str, Path]:
