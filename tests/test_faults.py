@@ -335,6 +335,22 @@ def test_accounts_file_with_hashed_passwords(tmp_path):
         auth.read_accounts(accounts)
 
 
+def test_add_operator_command_writes_a_hash(tmp_path, write_fleet, monkeypatch, capsys):
+    import io
+
+    from fleetwatch import cli
+    from monitor import auth
+
+    write_fleet("tcp/127.0.0.1:7447", ["r1"], extra='[monitor]\naccounts = "ops.txt"\n')
+    monkeypatch.setattr(sys, "stdin", io.StringIO("s3cret-pass\n"))
+    assert cli.main(["monitor", "--config", str(tmp_path / "fleet.toml"), "--add-operator", "ana"]) == 0
+    accounts = auth.read_accounts(tmp_path / "ops.txt")
+    assert auth.verify_password("s3cret-pass", accounts["ana"]) and not auth.verify_password("s3cret", accounts["ana"])
+    monkeypatch.setattr(sys, "stdin", io.StringIO("short\n"))
+    assert cli.main(["monitor", "--config", str(tmp_path / "fleet.toml"), "--add-operator", "bob"]) == 2
+    assert "at least 8 characters" in capsys.readouterr().err
+
+
 def test_serving_beyond_loopback_needs_accounts():
     conf = FleetConfig(site=SITE, robots=[], monitor=MonitorConf(host="0.0.0.0"))
     with pytest.raises(ConfigError, match="accounts"):
