@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from agents.sources import open_source
-from fleet import bus, keys, messages
+from fleet import bus, images, keys, messages
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import FleetConfig, RobotConf
 from fleet.messages import PoseMsg
@@ -60,6 +60,8 @@ class AgentCounts:
     poses: int = 0
     skipped: int = 0  # frames not sent: throttled to the camera's rate, or undecodable
     errors: int = 0  # puts that raised
+    rejected: int = 0  # frames refused from their header (over the pixel cap, mislabelled): also in skipped
+    bad_poses: int = 0  # poses with a non-finite value or a non-unit quaternion: also in skipped
 
 
 def check_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -218,6 +220,13 @@ def _publish(src: Source, robot: RobotConf, aconf: dict[str, Any], pose_pub: Any
             lagging = delay < -1.0
             stamp = wall0 + t / scale if restamp else ev.stamp
             if isinstance(ev, PoseEvent):
+                why = messages.pose_problem(ev.pose)
+                if why:  # every receiver would refuse it: say so here, once per kind, and skip it
+                    counts.skipped += 1
+                    if counts.bad_poses == 0:
+                        log.warning("agent %s: skipping a pose that %s (source %s; counted)", robot_id, why, src.spec)
+                    counts.bad_poses += 1
+                    continue
                 msg = PoseMsg(robot_id, stamp, pose_seq, ev.pose)
                 if _put(pose_pub, messages.encode(msg), pose_seq, robot_id, counts):
                     counts.poses += 1
@@ -234,6 +243,7 @@ def _publish(src: Source, robot: RobotConf, aconf: dict[str, Any], pose_pub: Any
             except ValueError as e:  # SourceError and ImageError are ValueErrors
                 log.warning("agent %s: skipping frame of %s: %s", robot_id, cam, e)
                 counts.skipped += 1
+                counts.rejected += isinstance(e, images.ImageRejected)
                 continue
             if seq == 0 and (frame.width, frame.height) != sizes[cam]:
                 log.warning("agent %s: camera %s frames are %dx%d but fleet.toml says %dx%d", robot_id, cam,

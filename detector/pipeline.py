@@ -171,6 +171,16 @@ class Trace:
     proposals: list[Any] = field(default_factory=list)  # parallax method: every proposal with its cues and ``why``
 
 
+def resolve_conf(preset: str, conf: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``preset``'s settings with ``conf`` merged in and checked, building no backend: cheap enough to run
+    before anything slow starts (``fleetwatch up`` does, so a typo is not found after minutes of start-up)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (valid: {', '.join(PRESETS)})")
+    out = merge_conf(merge_conf(DEFAULT_CONF, PRESETS[preset], f"preset {preset!r}"), conf, "pipeline")
+    _check_conf(out)
+    return out
+
+
 def _check_conf(c: dict[str, Any]) -> None:
     def need(ok: bool, key: str, what: str) -> None:
         if not ok:
@@ -223,16 +233,15 @@ def _check_conf(c: dict[str, Any]) -> None:
 
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as BGR uint8; unreadable, truncated or empty files raise ``FeatureError``."""
+    from fleet import images
+
     p = Path(path)
     if not p.is_file():
         raise FeatureError(f"{p}: no such image file")
-    data = np.fromfile(str(p), np.uint8)
-    if data.size == 0:
-        raise FeatureError(f"{p}: empty file")
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if img is None or img.size == 0:
-        raise FeatureError(f"{p}: not a readable image (corrupt, truncated or unsupported format)")
-    return img
+    try:  # header checked first: a decompression bomb is refused before any pixel is allocated
+        return images.read_file(p)
+    except images.ImageError as e:
+        raise FeatureError(str(e)) from e
 
 
 def _validate_image(image: Any, role: str) -> np.ndarray:

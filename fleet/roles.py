@@ -25,8 +25,9 @@ What each role may do (``P`` = ``fleet/@v1/{site}``):
 robot r    put ``P/r/camera/*/image``, ``P/r/pose``; liveliness token ``P/r/alive``; (subscribers to those)
 detector   read frames, poses, anomalies (hand-over); query the store; put ``P/*/anomalies/*``,
            ``P/*/stats`` (+ their subscribers); token ``P/detector/{own id}/alive``; read detector tokens
-store      queryable + reply on ``P/store/*``; read frames, poses, anomalies, stats (recording)
-monitor    read anomalies, poses, stats and the robots' liveliness
+store      queryable + reply on ``P/store/*``; read frames, poses, anomalies, stats (recording); put
+           ``P/store/status`` (its recorder's health)
+monitor    read anomalies, poses, stats, ``P/store/status`` and the robots' liveliness
 =========  ==========================================================================================
 
 An identity not in the table (another CA's certificate cannot even connect; a certificate of our CA or a
@@ -102,13 +103,16 @@ def _rules(conf: FleetConfig) -> tuple[list[dict[str, Any]], dict[str, list[str]
         _rule("store-record-sub", "ingress", ["declare_subscriber"], [frames, poses, anomalies, stats,
                                                                       keys.all_robots_all(site)]),
         _rule("store-record-data", "egress", ["put"], [frames, poses, anomalies, stats]),
-        *_reads("monitor-read", [anomalies, poses, stats]),
+        _rule("store-status-publish", "ingress", ["put"], [keys.store_status(site)]),
+        _rule("store-status-subscribers", "egress", ["declare_subscriber"], [keys.store_status(site)]),
+        *_reads("monitor-read", [anomalies, poses, stats, keys.store_status(site)]),
         _rule("monitor-alive-sub", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
               [keys.all_robots_alive(site)]),
         _rule("monitor-alive-data", "egress", ["liveliness_token"], [keys.all_robots_alive(site)]),
     ]
     grants: dict[str, list[str]] = {
-        STORE: ["store-serve", "store-queries", "store-record-sub", "store-record-data"],
+        STORE: ["store-serve", "store-queries", "store-record-sub", "store-record-data", "store-status-publish",
+                "store-status-subscribers"],
         MONITOR: ["monitor-read-sub", "monitor-read-data", "monitor-alive-sub", "monitor-alive-data"],
     }
     for r in conf.robots:

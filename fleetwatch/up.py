@@ -146,6 +146,16 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
                               f"{conf.bus.acl.detectors}; the router would give them no role")
         acl = roles.access_control(conf)
     roles.check_files(conf, members)  # certificates and passwords: before the slow clean-run simulation
+    if monitor and importlib.util.find_spec("monitor.server") is not None:  # its settings, before anything slow
+        from monitor import auth, server
+
+        mconf = server.monitor_conf(conf)
+        if mconf["accounts"]:
+            auth.read_accounts(mconf["accounts"])
+    check_detector_conf(conf)
+    busy = busy_ports(conf, monitor)
+    if busy:  # before anything slow: name the process holding the port (often an earlier ``up``)
+        raise ConfigError("; ".join(busy))
     stop_event = stop_event or threading.Event()
     runs = clean_runs(conf, sim_site, seed, clean_duration, out)
     # the router only listens: ``bus.connect`` is where the *clients* (children, other hosts) join it
@@ -224,6 +234,35 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
         print(f"stopped ({reason}): {printer.reports} reports, {printer.anomalous} with anomalies; "
               f"children exited {dict(zip([p.name for p, _ in order], codes, strict=True))}", file=out, flush=True)
     return 0 if reason in ("stopped", "duration") else 1
+
+
+def check_detector_conf(conf: FleetConfig) -> None:
+    """Backend name, preset and ``[detector.pipeline]`` settings, checked without loading any model
+    (the store would otherwise find a typo only after simulating the clean run)."""
+    from detector.features import backend_spec
+    from detector.pipeline import resolve_conf
+
+    backend_spec(conf.detector.backend)
+    resolve_conf(conf.detector.preset, conf.detector.pipeline or None)
+
+
+def busy_ports(conf: FleetConfig, monitor: bool = True) -> list[str]:
+    """What is already listening on the router's TCP endpoints or the monitor's port, naming the holder."""
+    from fleet import ports
+
+    out = []
+    for ep in conf.bus.listen:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.split("#")[0].rpartition(":")
+        if proto in ("tcp", "tls") and port.isdigit():
+            msg = ports.check_free(host.strip("[]"), int(port), f"bus.listen {ep}")
+            if msg:
+                out.append(msg)
+    if monitor:
+        msg = ports.check_free(conf.monitor.host, conf.monitor.port, "monitor.port")
+        if msg:
+            out.append(msg)
+    return out
 
 
 def _wait_ready(ready: Any, children: list, stop_event: Any, timeout: float, what: str) -> str:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fleet import bus, keys, messages
+from fleet import bus, images, keys, messages
 from fleet.config import CameraConf, FleetConfig
 from fleet.messages import AnomalyReport, Frame, PoseMsg
 from fleet.source import ImageEvent, Source, make_frame
@@ -46,11 +46,18 @@ class RecordCounts:
     poses: int = 0
     reports: int = 0
     bad: int = 0  # messages that did not decode or did not match their key
+    rejected: int = 0  # of which images refused from their header (pixel cap, size, format): also in bad
     by_camera: dict[str, int] = field(default_factory=dict)
 
 
-def _decode_sample(key: str, data: bytes, robot_id: str | None) -> Frame | PoseMsg | AnomalyReport | None:
-    """Decode a robot sample; ``MessageError`` when it is malformed or claims another robot or camera."""
+def _decode_sample(key: str, data: bytes, robot_id: str | None, sizes: dict[tuple[str, str], tuple[int, int]]
+                   | None = None) -> Frame | PoseMsg | AnomalyReport | None:
+    """Decode a robot sample; ``MessageError`` when it is malformed or claims another robot or camera.
+
+    Images are checked from their headers (``fleet.images.check``: pixel cap, format, stated size and the
+    camera's intrinsics from ``sizes``), so a bomb is never written into a run that others will decode;
+    ``images.ImageRejected`` is raised for those.
+    """
     try:
         info = keys.parse(key)
     except ValueError as e:
@@ -64,12 +71,22 @@ def _decode_sample(key: str, data: bytes, robot_id: str | None) -> Frame | PoseM
     if msg.robot_id != info.robot_id or getattr(msg, "camera", info.camera) != info.camera:
         raise messages.MessageError(
             f"message for {msg.robot_id}/{getattr(msg, 'camera', '')} arrived on key {key}")
+    if isinstance(msg, Frame):
+        images.check_frame(msg, (sizes or {}).get((msg.robot_id, msg.camera)))
+    elif isinstance(msg, AnomalyReport):
+        for name in ("query_jpeg", "reference_jpeg"):
+            if getattr(msg, name):
+                try:
+                    images.check(getattr(msg, name), "jpeg")
+                except images.ImageError as e:
+                    raise images.ImageRejected(f"{name}: {e}") from e
     return msg
 
 
 def _drain(q: queue.Queue, writer: RunWriter, counts: RecordCounts, robot_id: str | None, stop: Any,
            end: float | None, flush_s: float, kinds: tuple[type, ...],
-           before_first: Callable[[float], None] | None = None) -> None:
+           before_first: Callable[[float], None] | None = None,
+           sizes: dict[tuple[str, str], tuple[int, int]] | None = None) -> None:
     """Write queued samples until the stop marker; ``before_first(stamp)`` runs before the first write."""
     last_flush = time.monotonic()
     stopping = False
@@ -88,9 +105,10 @@ def _drain(q: queue.Queue, writer: RunWriter, counts: RecordCounts, robot_id: st
             return
         key, data = item
         try:
-            msg = _decode_sample(key, data, robot_id)
-        except messages.MessageError as e:
+            msg = _decode_sample(key, data, robot_id, sizes)
+        except (messages.MessageError, images.ImageError) as e:
             counts.bad += 1
+            counts.rejected += isinstance(e, images.ImageRejected)
             log.warning("recorder: skipping bad message on %s (%d so far): %s", key, counts.bad, e)
             continue
         if msg is None or not isinstance(msg, kinds):
@@ -127,6 +145,7 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.
     ``views=False`` leaves out the Foxglove views (half the size; replay and the store need only the wire).
     """
     robot = conf.robot(robot_id)
+    sizes = {(robot_id, c.name): (c.intrinsics.width, c.intrinsics.height) for c in robot.cameras}
     stop = stop_event if stop_event is not None else threading.Event()
     counts = RecordCounts()
     q: queue.Queue = queue.Queue()
@@ -149,14 +168,14 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.
                 ready_event.set()
             end = None if duration is None else time.monotonic() + duration
             try:
-                _drain(q, writer, counts, robot_id, stop, end, flush_s, (Frame, PoseMsg), camera_info)
+                _drain(q, writer, counts, robot_id, stop, end, flush_s, (Frame, PoseMsg), camera_info, sizes)
             finally:
                 sub.undeclare()
         # samples that arrived between the stop marker and undeclare
         while not q.empty():
             q.put(_STOP)
             _drain(q, writer, counts, robot_id, threading.Event(), None, flush_s, (Frame, PoseMsg),
-                   None if info_written else camera_info)
+                   None if info_written else camera_info, sizes)
         if not info_written:  # an empty recording still says which cameras it was for
             camera_info(time.time())
     log.info("recorded %d frames %s, %d poses into %s (%d bad messages skipped)", counts.frames,
@@ -219,3 +238,138 @@ def write_run(path: str | Path, source: Source, robot_id: str, camera_conf: list
     log.info("wrote %s (%s) for %s: %d frames, %d poses → %s", source.spec, meta, robot_id, counts.frames,
              counts.poses, path)
     return counts
+
+
+class ResilientRecording:
+    """The store's anomaly recording, where a full (or failing) disk is an alarm, not the recorder's end.
+
+    Why: the recorder used to stop with a traceback on ENOSPC and nothing told the monitor (issue 11). Here
+    a failed write or flush (``OSError``) abandons the current file — readable up to its last complete chunk
+    — logs the error once, counts it and raises ``alarm``. Reports heard while the disk is full wait in a
+    bounded buffer (``max_pending``; beyond it the oldest are dropped and counted), together with those
+    written since the last good flush, so a report that never reached the disk is not lost either. Every
+    ``retry_s`` a new file (``…-partN.mcap``) is tried; when it opens and takes the buffer, the alarm clears.
+    Quacks like ``RunWriter`` for ``_drain`` (``write``/``flush``); one thread only.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, *, flush_s: float = 1.0,
+                 retry_s: float = 5.0, max_pending: int = 256, opener: Callable[..., Any] = RunWriter) -> None:
+        self.base = Path(path)
+        self.metadata = dict(metadata or {})
+        self.flush_s, self.retry_s, self.max_pending = flush_s, retry_s, max_pending
+        self.opener = opener
+        self.part = 0
+        self.path: Path | None = None
+        self.writer: Any = None
+        self.unflushed: list[tuple[Any, bytes | None]] = []
+        self.pending: list[tuple[Any, bytes | None]] = []
+        self.written = self.write_errors = self.dropped = 0
+        self.alarm = ""
+        self.alarm_since: float | None = None
+        self._last_flush = time.monotonic()
+        self._next_try = 0.0
+        self._open()
+        if self.writer is None:
+            log.error("anomaly recorder: cannot open %s (%s); retrying every %.0f s", self.base, self.alarm,
+                      retry_s)
+
+    def _open(self) -> bool:
+        b = self.base
+        path = b if self.part == 0 else b.with_name(f"{b.stem}-part{self.part}{b.suffix}")
+        try:
+            self.writer = self.opener(path, metadata=self.metadata, flush_s=1e9)
+        except OSError as e:
+            self._fail_open(e)
+            return False
+        self.path, self.part = path, self.part + 1
+        return True
+
+    def _fail_open(self, e: OSError) -> None:
+        self.write_errors += 1
+        self.alarm = f"cannot write anomaly recordings: {e.strerror or e}"
+        self.alarm_since = self.alarm_since or time.time()
+        self._next_try = time.monotonic() + self.retry_s
+
+    def _fail(self, e: OSError) -> None:
+        first = not self.alarm
+        self._fail_open(e)
+        self._queue(self.unflushed)
+        self.unflushed = []
+        broken, self.writer = self.writer, None
+        try:  # give the file handle back; the file stays readable up to its last complete chunk
+            f = getattr(broken, "_file", None)
+            if f is not None:
+                f.close()
+        except OSError:
+            pass
+        (log.error if first else log.debug)("anomaly recorder: %s on %s (%d errors); buffering up to %d reports "
+                                            "and retrying every %.0f s", e.strerror or e, self.path,
+                                            self.write_errors, self.max_pending, self.retry_s)
+
+    def _queue(self, items: list[tuple[Any, bytes | None]]) -> None:
+        self.pending.extend(items)
+        over = len(self.pending) - self.max_pending
+        if over > 0:
+            del self.pending[:over]
+            self.dropped += over
+
+    def _resume(self) -> None:
+        if time.monotonic() < self._next_try or not self._open():
+            return
+        backlog, self.pending = self.pending, []
+        try:
+            for msg, data in backlog:
+                self.writer.write(msg, data)
+            self.writer.flush()
+        except OSError as e:
+            self.unflushed = backlog
+            self._fail(e)
+            return
+        self.written += len(backlog)
+        log.warning("anomaly recorder: writing again to %s after %.0f s (%d buffered reports written, %d dropped)",
+                    self.path, time.time() - (self.alarm_since or time.time()), len(backlog), self.dropped)
+        self.alarm, self.alarm_since = "", None
+        self._last_flush = time.monotonic()
+
+    def write(self, msg: Any, data: bytes | None = None) -> None:
+        if self.writer is None:
+            self._queue([(msg, data)])
+            self._resume()
+            return
+        try:
+            self.writer.write(msg, data)
+        except OSError as e:
+            self.unflushed.append((msg, data))
+            self._fail(e)
+            return
+        self.unflushed.append((msg, data))
+        if time.monotonic() - self._last_flush >= self.flush_s:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.writer is None:
+            self._resume()
+            return
+        try:
+            self.writer.flush()
+        except OSError as e:
+            self._fail(e)
+            return
+        self.written += len(self.unflushed)
+        self.unflushed = []
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        self.flush()
+        if self.writer is not None:
+            try:
+                self.writer.close()
+            except OSError as e:
+                self._fail(e)
+        if self.pending:
+            log.error("anomaly recorder: %d reports could not be written (disk full at exit)", len(self.pending))
+
+    def status(self) -> dict[str, Any]:
+        return {"recording": str(self.path or ""), "reports": self.written, "write_errors": self.write_errors,
+                "pending": len(self.pending) + len(self.unflushed), "dropped": self.dropped, "alarm": self.alarm,
+                "alarm_since": self.alarm_since}

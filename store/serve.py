@@ -54,6 +54,7 @@ default_conf: dict[str, Any] = {
     "max_pose_gap_s": 1.0,  # no keyframe where the bracketing poses are further apart than this
     "cache": True,  # cache features / calibration next to the run files
     "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
+    "status_s": 5.0,  # StoreStats (recorder health) published this often
 }
 
 
@@ -106,18 +107,23 @@ def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: 
                          f"`fleetwatch store import {path} --robot ROBOT --out RUN.mcap` and serve RUN.mcap")
     if not path.is_file():
         raise StoreError(f"clean run {path} does not exist")
-    infos = read_camera_info(path)
+    from store.mcap_io import McapFormatError
+
     poses: dict[str, list[StampedPose]] = {}
     frames: list[Frame] = []
-    for msg in read_messages(path):
-        if isinstance(msg, PoseMsg):
-            poses.setdefault(msg.robot_id, []).append(StampedPose(msg.stamp, msg.pose))
-        elif isinstance(msg, Frame):
-            frames.append(msg)
+    try:  # empty, garbage or damaged: one clear error naming the file and the byte offset
+        infos = read_camera_info(path)
+        for msg in read_messages(path):
+            if isinstance(msg, PoseMsg):
+                poses.setdefault(msg.robot_id, []).append(StampedPose(msg.stamp, msg.pose))
+            elif isinstance(msg, Frame):
+                frames.append(msg)
+    except McapFormatError as e:
+        raise StoreError(f"clean run {e}") from e
     for buf in poses.values():
         buf.sort(key=lambda p: p.stamp)
     out: list[RefFrame] = []
-    skipped = 0
+    skipped = bad = 0
     for f in frames:
         ext = infos[(f.robot_id, f.camera)][1] if (f.robot_id, f.camera) in infos else \
             _extrinsics(conf, f.robot_id, f.camera)
@@ -128,8 +134,16 @@ def load_run(path: str | Path, conf: FleetConfig | None = None, max_pose_gap_s: 
         if base is None:
             skipped += 1
             continue
+        try:
+            jpeg = _to_jpeg(f)
+        except StoreError as e:  # one bad frame (a bomb, a mislabelled image) costs that frame only
+            bad += 1
+            log.warning("%s: skipping %s", path, e)
+            continue
         out.append(RefFrame(f"{path.stem}/{f.robot_id}/{f.camera}/{f.seq}", f.robot_id, f.camera, f.stamp,
-                            base.compose(ext), _to_jpeg(f), str(path)))
+                            base.compose(ext), jpeg, str(path)))
+    if bad:
+        log.warning("%s: %d frames refused (image header: over the pixel cap, mislabelled or corrupt)", path, bad)
     if skipped:
         log.warning("%s: %d frames have no base pose within %.1f s; not used as references", path, skipped,
                     max_pose_gap_s)
@@ -470,8 +484,13 @@ def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event
                      ", ".join(f"{c}: {len(v)}" for c, v in store.by_camera.items()), keys.store_reference(site))
             if ready_event is not None:
                 ready_event.set()
+            status_pub = sess.declare_publisher(keys.store_status(site))
+            last_status = 0.0
             while not stop_event.wait(0.2):
-                pass
+                if time.monotonic() - last_status >= float(sconf["status_s"]):
+                    last_status = time.monotonic()
+                    _publish_status(status_pub, store, recorder)
+            status_pub.undeclare()
             qa.undeclare()
             qc.undeclare()
         finally:
@@ -483,14 +502,27 @@ def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event
     return 0
 
 
+def _publish_status(pub: Any, store: ReferenceStore, recorder: _Recorder | None) -> None:
+    """``StoreStats`` on the bus: the monitor shows the recorder's alarm (a full disk) to operators."""
+    from fleet import messages
+
+    rec = recorder.writer.status() if recorder is not None else {}
+    msg = messages.StoreStats(time.time(), len(store), store.n_queries, store.n_errors, **rec)
+    try:
+        pub.put(messages.encode(msg))
+    except Exception:  # noqa: BLE001 — health reporting never stops the store
+        log.debug("cannot publish store status", exc_info=True)
+
+
 class _Recorder:
     """``store.record.record_anomalies`` in a thread with its own writer and stop event."""
 
     def __init__(self, conf: FleetConfig, session: Any) -> None:
-        from store.mcap_io import RunWriter
+        from store.record import ResilientRecording
 
         self.path = conf.path(conf.store.root) / (time.strftime("anomalies-%Y%m%d-%H%M%S") + f"-{os.getpid()}.mcap")
-        self.writer = RunWriter(self.path, metadata={"kind": "anomalies", "site": conf.site})
+        # a full disk is an alarm (StoreStats.alarm, shown by the monitor) and recording resumes with space
+        self.writer = ResilientRecording(self.path, metadata={"kind": "anomalies", "site": conf.site})
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, args=(session, conf.site), name="store-recorder",
                                        daemon=True)
