@@ -395,7 +395,7 @@ def test_a_forged_report_never_reaches_the_monitor(tmp_path, pki):
 
         try:
             assert ready.wait(30), "monitor did not start"
-            base = url.get_nowait().rstrip("/")
+            base = url.get_nowait().partition("#")[0].rstrip("/")  # the printed link carries a login token
             forged = messages.encode(report("r1", seq=66))
             mislabelled = report("r1", seq=77, claimed="r2")  # passes the ACL (a detector may report anomalies)
 
@@ -561,7 +561,8 @@ def test_the_acl_gives_each_role_only_its_keys(tmp_path, pki):
     ingress_puts = {who: [k for rid in granted for k in rules[rid]["key_exprs"]
                           if rules[rid]["flows"] == ["ingress"] and "put" in rules[rid]["messages"]]
                     for who, granted in policies.items()}
-    assert ingress_puts["monitor"] == [] and ingress_puts["store"] == []
+    assert ingress_puts["monitor"] == []  # the monitor only reads
+    assert ingress_puts["store"] == [keys.store_status(SITE)]  # the store puts only its own health
     assert ingress_puts["detector-d1"] == [keys.all_anomalies(SITE), keys.all_stats(SITE)]
     subjects = {s["id"]: s for s in acl["subjects"]}
     assert subjects["robot-r2"] == {"id": "robot-r2", "cert_common_names": ["robot-r2"]}
