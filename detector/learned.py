@@ -143,12 +143,27 @@ class _LightGlueBackend(Backend):
         self._validate_conf()
         import torch
 
+        from detector.runtime import resolve_bf16, resolve_device
+
         if self.conf["threads"] > 0:
             # process-wide: torch has one intra-op pool
             torch.set_num_threads(int(self.conf["threads"]))
-        self._extractor = self._build_extractor()
-        self._matcher = self._build_matcher()
+        # resolved once: "auto" follows the host (CUDA when torch sees a GPU; bf16 when the CPU computes it)
+        self.device = resolve_device(self.conf["device"])
+        self.bf16 = resolve_bf16(self.conf["bf16"], self.device)
+        self._extractor = self._build_extractor().to(self.device)
+        self._matcher = self._build_matcher().to(self.device)
         log.info("backend %s ready: %s", self.name, self.settings())
+
+    def settings(self) -> dict[str, Any]:
+        """The merged configuration with ``device`` and ``bf16`` as resolved on this host (caches keyed by
+        the settings must not mix features computed in another precision)."""
+        return {**self.conf, "device": self.device, "bf16": self.bf16}
+
+    def _autocast(self) -> Any:
+        import torch
+
+        return torch.autocast(self.device, dtype=torch.bfloat16, enabled=self.bf16)
 
     # ---- configuration -------------------------------------------------------------------------------------
     def _validate_conf(self) -> None:
@@ -168,7 +183,8 @@ class _LightGlueBackend(Backend):
         need("max_keypoints", is_int(c["max_keypoints"]) and c["max_keypoints"] > 0, "a positive integer")
         need("resize", is_int(c["resize"]) and (c["resize"] == 0 or c["resize"] >= 32), "0 or an integer ≥ 32")
         need("threads", is_int(c["threads"]) and c["threads"] >= 0, "an integer ≥ 0")
-        need("bf16", isinstance(c["bf16"], bool), "true or false")
+        need("bf16", isinstance(c["bf16"], bool) or c["bf16"] == "auto", "\"auto\", true or false")
+        need("device", c["device"] in ("auto", "cpu", "cuda"), "\"auto\", \"cpu\" or \"cuda\"")
         for key in ("depth_confidence", "width_confidence"):
             v = c[key]
             need(key, is_num(v) and (v == -1 or 0 < v < 1), "-1 (off) or a number in (0, 1)")
@@ -200,7 +216,7 @@ class _LightGlueBackend(Backend):
             depth_confidence=self.conf["depth_confidence"],
             width_confidence=self.conf["width_confidence"],
             filter_threshold=0.0,
-            mp=self.conf["bf16"],
+            mp=self.bf16,
         )
         state = _lightglue_state(_load_state_dict(path), arch["n_layers"], self._matcher_prefix)
         _load_checked(matcher, state, path, frozenset({"confidence_thresholds"}))
@@ -238,9 +254,15 @@ class _LightGlueBackend(Backend):
         import torch
 
         tensor, (sx, sy), (w, h) = self._prepare(image, rgb=self._rgb)
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.conf["bf16"]):
-            kpts, scores, desc = self._detect(tensor)
-        kpts = kpts.float().numpy().astype(np.float32).reshape(-1, 2)
+        with torch.inference_mode(), self._autocast():
+            kpts, scores, desc = self._detect(tensor.to(self.device))
+        return self._features(kpts, scores, desc, (sx, sy), (w, h))
+
+    def _features(self, kpts: torch.Tensor, scores: torch.Tensor, desc: torch.Tensor, scale: tuple[float, float],
+                  size: tuple[int, int]) -> Features:
+        """Network outputs → ``Features`` in pixels of the original image (undoing ``resize``)."""
+        (sx, sy), (w, h) = scale, size
+        kpts = kpts.float().cpu().numpy().astype(np.float32).reshape(-1, 2)
         if sx != 1.0 or sy != 1.0:
             # pixel centres: pixel i of the resized image covers (i + 0.5) / s - 0.5 of the original
             kpts = ((kpts + 0.5) / np.array([sx, sy], np.float32) - 0.5).astype(np.float32)
@@ -248,8 +270,8 @@ class _LightGlueBackend(Backend):
         np.clip(kpts[:, 1], 0, h - 1, out=kpts[:, 1])
         return Features(
             keypoints=kpts,
-            scores=scores.float().numpy().astype(np.float32).reshape(-1),
-            descriptors=desc.float().numpy().astype(np.float32).reshape(len(kpts), desc.shape[-1]),
+            scores=scores.float().cpu().numpy().astype(np.float32).reshape(-1),
+            descriptors=desc.float().cpu().numpy().astype(np.float32).reshape(len(kpts), desc.shape[-1]),
             image_size=(int(w), int(h)),
             backend=self.name,
         )
@@ -270,16 +292,17 @@ class _LightGlueBackend(Backend):
 
         def side(f: Features) -> dict[str, torch.Tensor]:
             return {
-                "keypoints": torch.from_numpy(np.ascontiguousarray(f.keypoints, np.float32))[None],
-                "descriptors": torch.from_numpy(np.ascontiguousarray(f.descriptors, np.float32))[None],
-                "image_size": torch.tensor([f.image_size], dtype=torch.float32),
+                "keypoints": torch.from_numpy(np.ascontiguousarray(f.keypoints, np.float32))[None].to(self.device),
+                "descriptors": torch.from_numpy(np.ascontiguousarray(f.descriptors, np.float32))[None].to(
+                    self.device),
+                "image_size": torch.tensor([f.image_size], dtype=torch.float32, device=self.device),
             }
 
         with torch.inference_mode():
             out = self._matcher({"image0": side(ref), "image1": side(query)})
-        m0 = out["matches0"][0]
+        m0 = out["matches0"][0].cpu()
         keep = torch.nonzero(m0 > -1).squeeze(-1)
-        conf = out["matching_scores0"][0][keep].float().clamp_(0.0, 1.0)
+        conf = out["matching_scores0"][0].cpu()[keep].float().clamp_(0.0, 1.0)
         return Matches(
             ref=keep.numpy().astype(np.int64),
             query=m0[keep].numpy().astype(np.int64),
@@ -295,7 +318,9 @@ class XFeatLighterGlue(_LightGlueBackend):
         "max_keypoints": 1024,  # XFeat top_k: the strongest keypoints kept
         "detection_threshold": 0.05,  # keypoint heatmap value a keypoint must exceed
         "resize": BACKENDS[name].input_size,  # longest side the network sees, in px (only shrinks); 0 = native size
-        "bf16": True,  # bfloat16 autocast on CPU: 2.3–2.5× faster on AMX/AVX512-BF16 CPUs, slower without
+        "bf16": "auto",  # bfloat16 autocast: "auto" = where the CPU has AMX/AVX512-BF16 (2.3–2.5× faster there,
+        # 1.5× slower without) or the GPU supports it; true / false force it
+        "device": "auto",  # "auto" (CUDA when torch sees a GPU) | "cpu" | "cuda" (detector.runtime)
         "threads": 0,  # torch intra-op threads (process-wide); 0 = torch's default
         "depth_confidence": -1,  # LightGlue early stopping; -1 disables (LighterGlue was tuned without)
         "width_confidence": 0.95,  # LightGlue point pruning; -1 disables
@@ -326,16 +351,43 @@ class XFeatLighterGlue(_LightGlueBackend):
         import torch
         import torch.nn.functional as F
 
-        from detector.registration import DenseMap
-
         tensor, _, _ = self._prepare(image, rgb=False)
         h, w = tensor.shape[-2:]
         h32, w32 = max(32, (h // 32) * 32), max(32, (w // 32) * 32)
         tensor = F.interpolate(tensor, (h32, w32), mode="bilinear", align_corners=False)
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.conf["bf16"]):
-            feats, _, _ = self._extractor.net(tensor)
-        feats = F.normalize(feats.float(), dim=1)
-        return DenseMap(np.ascontiguousarray(feats[0].numpy(), np.float32), (int(w32), int(h32)))
+        with torch.inference_mode(), self._autocast():
+            feats, _, _ = self._extractor.net(tensor.to(self.device))
+        return self._dense_map(feats, (int(w32), int(h32)))
+
+    @staticmethod
+    def _dense_map(raw: torch.Tensor, size: tuple[int, int]) -> Any:
+        import torch.nn.functional as F
+
+        from detector.registration import DenseMap
+
+        feats = F.normalize(raw.float(), dim=1)
+        return DenseMap(np.ascontiguousarray(feats[0].cpu().numpy(), np.float32), size)
+
+    def extract_dense(self, image: np.ndarray) -> tuple[Features, Any]:
+        """``extract`` and ``dense`` of one image from **one** forward pass of the network.
+
+        Both run XFeat's backbone on the same input (``_prepare``, then kornia's resize to multiples of 32,
+        which ``dense`` repeats), so the backbone's descriptor output that ``detectAndCompute`` computes is
+        kept (a forward hook) and normalised as ``dense`` does: the results equal the two separate calls, at
+        the cost of one pass (measured: −34 ms CPU per query frame at 640×480, one thread)."""
+        import torch
+
+        tensor, (sx, sy), (w, h) = self._prepare(image, rgb=False)
+        hh, ww = tensor.shape[-2:]
+        size = (max(32, (int(ww) // 32) * 32), max(32, (int(hh) // 32) * 32))
+        kept: list[torch.Tensor] = []
+        handle = self._extractor.net.register_forward_hook(lambda _m, _i, out: kept.append(out[0]))
+        try:
+            with torch.inference_mode(), self._autocast():
+                kpts, scores, desc = self._detect(tensor.to(self.device))
+        finally:
+            handle.remove()
+        return self._features(kpts, scores, desc, (sx, sy), (w, h)), self._dense_map(kept[0], size)
 
 
 class AlikedLightGlue(_LightGlueBackend):
@@ -347,7 +399,8 @@ class AlikedLightGlue(_LightGlueBackend):
         "detection_threshold": 0.2,  # score a keypoint must exceed (LightGlue's default); 0 = top max_keypoints
         "nms_radius": 2,  # non-maximum suppression window = 2·radius + 1 px
         "resize": BACKENDS[name].input_size,  # longest side the network sees, in px (only shrinks); 0 = native size
-        "bf16": True,  # bfloat16 autocast for LightGlue only; ALIKED stays float32 (autocast was 4× slower)
+        "bf16": "auto",  # bfloat16 autocast for LightGlue only; ALIKED stays float32 (autocast was 4× slower)
+        "device": "auto",  # "auto" (CUDA when torch sees a GPU) | "cpu" | "cuda" (detector.runtime)
         "channels_last": True,  # channels_last backbone on CPU (463 → 351 ms measured at 640×480)
         "threads": 0,  # torch intra-op threads (process-wide); 0 = torch's default
         "depth_confidence": 0.95,  # LightGlue early stopping; -1 disables
@@ -379,7 +432,7 @@ class AlikedLightGlue(_LightGlueBackend):
         if self.conf["channels_last"]:
             image = image.contiguous(memory_format=torch.channels_last)
         # ALIKED's grid_sample is unreliable in half precision on CPU (kornia #5810): keep it float32
-        with torch.autocast("cpu", enabled=False):
+        with torch.autocast(self.device, enabled=False):
             f = self._extractor(image)[0]
         return f.keypoints, f.keypoint_scores, f.descriptors
 
@@ -393,7 +446,9 @@ class DiskLightGlue(_LightGlueBackend):
         "detection_threshold": 0.0,  # heatmap value a keypoint must exceed
         "nms_radius": 2,  # non-maximum suppression window = 2·radius + 1 px
         "resize": BACKENDS[name].input_size,  # longest side the network sees, in px (only shrinks); 0 = native size
-        "bf16": True,  # bfloat16 autocast on CPU: 2.3–2.5× faster on AMX/AVX512-BF16 CPUs, slower without
+        "bf16": "auto",  # bfloat16 autocast: "auto" = where the CPU has AMX/AVX512-BF16 (2.3–2.5× faster there,
+        # 1.5× slower without) or the GPU supports it; true / false force it
+        "device": "auto",  # "auto" (CUDA when torch sees a GPU) | "cpu" | "cuda" (detector.runtime)
         "threads": 0,  # torch intra-op threads (process-wide); 0 = torch's default
         "depth_confidence": 0.95,  # LightGlue early stopping; -1 disables
         "width_confidence": 0.99,  # LightGlue point pruning; -1 disables

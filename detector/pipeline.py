@@ -261,6 +261,14 @@ def _rescaled(f: Features, size: tuple[int, int]) -> Features:
     return Features(kp, f.scores, f.descriptors, (int(size[0]), int(size[1])), f.backend)
 
 
+def _digest(image: np.ndarray) -> bytes:
+    """Content key of an image (the dense-map cache's)."""
+    import hashlib
+
+    return hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest() + bytes(str(image.shape),
+                                                                                            "ascii")
+
+
 def _lookup(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """``mask`` (any dtype, H×W) at float points [N×2] (x, y); points outside read as 0."""
     h, w = mask.shape[:2]
@@ -373,7 +381,16 @@ class Pipeline:
         return default_delta(self.backend)
 
     def extract(self, image: np.ndarray | str | Path) -> Features:
-        return self.backend.extract(_validate_image(image, "input"))
+        """The backend's features of ``image``. A backend that computes its dense map in the same forward
+        pass (``extract_dense``) leaves that map in the dense cache, so the comparisons of this image with
+        its references (``_compare_parallax``) do not run the network again: the same result, one pass."""
+        image = _validate_image(image, "input")
+        both = getattr(self.backend, "extract_dense", None)
+        if both is None or self.conf["method"] != "parallax":
+            return self.backend.extract(image)
+        feats, dense = both(image)
+        self.remember_dense(image, dense)
+        return feats
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                 query_feats: Features | None = None, delta: float | None = None, eps: float | None = None) -> Report:
@@ -559,18 +576,21 @@ class Pipeline:
         """The backend's dense map of ``image``, kept for the last few images: the detector service and
         ``fleetwatch eval`` compare one query with a second reference (confirmation), and consecutive frames
         with the same reference, so a map is computed once per image, not once per comparison."""
-        import hashlib
-
-        key = hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest() + bytes(str(image.shape),
-                                                                                               "ascii")
+        key = _digest(image)
         if key in self._dense_cache:
             self._dense_cache.move_to_end(key)
             return self._dense_cache[key]
         dense = self.backend.dense(image)
+        self.remember_dense(image, dense, key)
+        return dense
+
+    def remember_dense(self, image: np.ndarray, dense: Any, key: bytes | None = None) -> None:
+        """Keep ``dense`` as the dense map of ``image`` (the last few images), for ``_dense``."""
+        key = key or _digest(image)
         self._dense_cache[key] = dense
+        self._dense_cache.move_to_end(key)
         while len(self._dense_cache) > 4:
             self._dense_cache.popitem(last=False)
-        return dense
 
     def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, static: Matches,
                           ov: Any, fields: dict[str, Any], timings: dict[str, float], trace: Trace) -> Report:
