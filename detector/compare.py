@@ -96,6 +96,13 @@ def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[], Report | N
     return report, ""
 
 
+def _cpu_ms(pipeline: Any) -> float:
+    """CPU ms spent so far by ``pipeline``'s work: a worker process's own count (``detector.pool``), else this
+    thread's CPU time (exact for a one-thread backend; the backend's other intra-op threads are not in it)."""
+    f = getattr(pipeline, "cpu_ms", None)
+    return float(f()) if callable(f) else time.thread_time() * 1e3
+
+
 class StoreClient:
     """Reference queries to the store over the bus; a query flies while the caller works meanwhile."""
 
@@ -220,6 +227,7 @@ class FrameComparison:
         # while the query's features are extracted; otherwise extraction (which needs no pose) goes first
         # and the bracketing pose (≤ 1/pose_rate later) has usually arrived by the time it is needed.
         t0 = time.perf_counter()
+        cpu0 = _cpu_ms(pipeline)
         pose, why = self._camera_pose(cam, frame.stamp, wait=False)
         pending, qwhy = ask(pose) if pose is not None else (None, "")
         t1 = time.perf_counter()
@@ -261,9 +269,10 @@ class FrameComparison:
         t_confirm = (time.perf_counter() - t2) * 1e3 - t_compare
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync
+        # cpu_ms: CPU time of the vision work (the worker process's, or this thread's in process)
         timings.update(store_wait_ms=t_store, service_extract_ms=t_extract, compare_ms=t_compare,
                        confirm_ms=t_confirm, pipeline_ms=t_extract + t_compare + t_confirm,
-                       service_ms=(time.perf_counter() - t0) * 1e3)
+                       service_ms=(time.perf_counter() - t0) * 1e3, cpu_ms=_cpu_ms(pipeline) - cpu0)
         report = msgspec.structs.replace(report, timings_ms=timings)
         has_regions = report.status == "ok" and bool(report.regions)
         query_jpeg = b""

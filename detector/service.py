@@ -52,7 +52,10 @@ log = logging.getLogger(__name__)
 __all__ = ["DetectorService", "assign", "default_conf", "main", "rendezvous_owner"]
 
 default_conf: dict[str, Any] = {
-    "workers": 1,  # comparison threads (each with its own pipeline); 1 uses the backend's own threads
+    # comparison workers, each with its own pipeline; None = fleet.toml's [detector] workers ("auto": one per
+    # core; 1 with a given pipeline_factory). With the default pipeline, > 1 are processes of one torch thread
+    # each (detector.pool); 1 runs in this process with the backend's own threads; a given factory's are threads
+    "workers": None,
     "pose_buffer_max": 600,  # poses kept per robot (30 s at 20 Hz)
     "max_pose_gap_s": 0.5,  # no interpolation across a gap longer than this
     "pose_wait_s": 0.5,  # a frame newer than the newest pose waits this long for the pose to arrive
@@ -94,6 +97,13 @@ class DetectorService:
             conf.robot(r)  # unknown robot → ConfigError naming it
         self.candidates = pinned or [r.robot_id for r in conf.robots]
         self.pipeline_factory = pipeline_factory or (lambda: _default_pipeline(conf))
+        self.processes = pipeline_factory is None  # the default pipeline can be rebuilt in a worker process
+        from detector.pool import resolve_workers
+
+        w = self.sc["workers"]
+        if w is None:  # a given factory (tests, benchmarks) keeps one worker unless told otherwise
+            w = conf.detector.workers if self.processes else 1
+        self.n_workers = resolve_workers(w)
         self.stop_event: Event = threading.Event()
         self.counters = ServiceStats(detector_id, self.candidates)
         cams = {(rid, c.name): Camera(rid, c) for rid in self.candidates for c in conf.robot(rid).cameras}
@@ -211,6 +221,16 @@ class DetectorService:
                 log.exception("%s: publishing a report failed", self.id)
             self.ownership.frame_done(time.perf_counter() - t0)
 
+    def _pipelines(self) -> list[PipelineLike]:
+        """One pipeline per worker: processes (``detector.pool``) for the default pipeline when there is more
+        than one worker, else built here."""
+        if self.processes and self.n_workers > 1:
+            from detector.pool import start_pool
+
+            log.info("%s: starting %d comparison worker processes (one torch thread each)", self.id, self.n_workers)
+            return list(start_pool(self.conf, self.n_workers, f"{self.id}-worker"))
+        return [self.pipeline_factory() for _ in range(self.n_workers)]
+
     def publish_stats(self) -> None:
         if self.publisher is not None:
             self.publisher.stats_of(self.ownership.owned_robots())
@@ -223,7 +243,7 @@ class DetectorService:
         comparison = self.comparison = FrameComparison(self.conf, self.id, self.sc, self.poses, store,
                                                        self.counters, self.camera_delta, stop_event)
         publisher = self.publisher = ReportPublisher(session, site, self.id, self.counters)
-        pipelines = [self.pipeline_factory() for _ in range(max(1, int(self.sc["workers"])))]
+        pipelines = self._pipelines()
         subs = []
         for rid in self.candidates:
             subs.append(session.declare_subscriber(keys.pose(site, rid), self.on_pose))
@@ -245,8 +265,9 @@ class DetectorService:
                    for i, p in enumerate(pipelines)]
         for w in workers:
             w.start()
-        log.info("detector %s up: %s robots %s, backend %s", self.id, "pinned" if self.static else "shared",
-                 self.candidates, pipelines[0].backend.name)
+        log.info("detector %s up: %s robots %s, backend %s, %d worker%s", self.id,
+                 "pinned" if self.static else "shared", self.candidates, pipelines[0].backend.name, len(pipelines),
+                 " processes" if len(pipelines) > 1 and self.processes else "s" if len(pipelines) > 1 else "")
         if ready_event is not None:
             ready_event.set()
         next_stats = time.monotonic() + float(self.sc["stats_period_s"])
@@ -264,6 +285,13 @@ class DetectorService:
             self.poses.wake()
             for w in workers:
                 w.join(30.0)
+            for p in pipelines:
+                close = getattr(p, "close", None)
+                if close is not None:
+                    try:
+                        close()
+                    except Exception:  # noqa: BLE001 - shutting down: keep closing the rest
+                        log.exception("closing a comparison worker failed")
             try:
                 self.publish_stats()  # final counts (drops included) before leaving
             except Exception:  # noqa: BLE001

@@ -70,6 +70,11 @@ class DetectorConf(msgspec.Struct, forbid_unknown_fields=True):
     max_angle_deg: float = 30.0
     robots: list[str] = []  # robots served; empty = share all robots with the other detectors
     weights_dir: str | None = None  # SuperPoint/SuperGlue weight files
+    # where the learned backends run: "auto" = CUDA when torch sees a GPU, else the CPU (detector.runtime)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    # comparison workers of one detector service: "auto" = one process per usable core (one torch thread
+    # each); 1 = in the service's own process with the backend's threads (detector.pool)
+    workers: Literal["auto"] | int = "auto"
 
 
 class MonitorConf(msgspec.Struct, forbid_unknown_fields=True):
@@ -148,6 +153,9 @@ def _validate(cfg: FleetConfig, source: str) -> FleetConfig:
             raise ConfigError(f"{source}: {name} = {v!r}; expected a positive number")
     if isinstance(cfg.detector.delta, float) and not 0.0 <= cfg.detector.delta < 1.0:
         raise ConfigError(f"{source}: detector.delta = {cfg.detector.delta!r}; expected 0 ≤ Δ < 1")
+    w = cfg.detector.workers
+    if w != "auto" and (isinstance(w, bool) or not isinstance(w, int) or w < 1):
+        raise ConfigError(f"{source}: detector.workers = {w!r}; expected \"auto\" or an integer ≥ 1")
     if not 0 <= cfg.monitor.port < 65536:
         raise ConfigError(f"{source}: monitor.port = {cfg.monitor.port!r}; expected 1..65535 (0: any free port)")
     for r in cfg.detector.robots:

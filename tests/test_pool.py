@@ -1,0 +1,103 @@
+"""Comparison workers in processes (``detector.pool``): the same reports as the in-process pipeline, errors
+passed back, a dead worker restarted — and the worker count and device/precision settings resolved."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+
+from detector.synth import make_pair
+from fleet.conf import ConfigError
+
+
+@pytest.fixture(scope="module")
+def orb_conf(tmp_path_factory):
+    from conftest import fleet_toml
+
+    from fleet import config
+
+    d = tmp_path_factory.mktemp("pool")
+    return config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"], detector='backend = "orb"\npreset = "homography"'),
+                        "t", str(d))
+
+
+@pytest.fixture(scope="module")
+def worker(orb_conf):
+    from detector.pool import WorkerPipeline
+
+    w = WorkerPipeline(orb_conf, "test-worker")
+    yield w
+    w.close()
+
+
+def _same(a, b) -> bool:
+    return msgspec.structs.replace(a, timings_ms={}) == msgspec.structs.replace(b, timings_ms={})
+
+
+def test_worker_process_gives_the_reports_of_the_in_process_pipeline(orb_conf, worker):
+    from detector.factory import build_pipeline
+
+    local = build_pipeline(orb_conf, threads=1)
+    assert worker.backend.name == "orb" and worker.backend.settings() == local.backend.settings()
+    for kind, seed in (("added", 1), ("removed", 2), ("none", 3)):
+        p = make_pair(kind, size=(320, 240), seed=seed)
+        qf_remote, qf_local = worker.extract(p.query), local.extract(p.query)
+        assert np.array_equal(qf_remote.keypoints, qf_local.keypoints)
+        assert np.array_equal(qf_remote.descriptors, qf_local.descriptors)
+        rf = local.extract(p.ref)
+        r_remote = worker.compare(p.ref, p.query, rf, qf_remote, 0.2)
+        r_local = local.compare(p.ref, p.query, rf, qf_local, 0.2)
+        assert r_remote.status == "ok" and _same(r_remote, r_local)
+    assert worker.cpu_ms() > 0
+
+
+def test_worker_passes_errors_back_and_keeps_serving(worker):
+    from detector.features import FeatureError
+
+    with pytest.raises(FeatureError, match="dtype"):
+        worker.extract(np.zeros((64, 64), np.float32))
+    p = make_pair("added", size=(320, 240), seed=4)
+    assert len(worker.extract(p.query)) > 0  # the same process answers the next call
+    assert worker.restarts == 0
+
+
+def test_a_killed_worker_fails_one_call_and_is_restarted(orb_conf):
+    from detector.pool import WorkerError, WorkerPipeline
+
+    w = WorkerPipeline(orb_conf, "test-victim")
+    try:
+        p = make_pair("added", size=(320, 240), seed=5)
+        w._proc.kill()
+        w._proc.join(5)
+        first = w.extract(p.query)  # noticed before sending: started again, the call succeeds
+        assert w.restarts == 1 and len(first) > 0
+        w._conn.close()  # a pipe broken mid-flight: that call fails with the reason, the next one works
+        with pytest.raises((WorkerError, OSError)):
+            w.extract(p.query)
+        assert len(w.extract(p.query)) == len(first)
+    finally:
+        w.close()
+
+
+def test_worker_count_resolution(monkeypatch):
+    from detector import pool
+
+    monkeypatch.setattr(pool, "usable_cores", lambda: 6)
+    assert pool.resolve_workers("auto") == 6
+    assert pool.resolve_workers(3) == 3
+    for bad in (0, -1, True, "two", 1.5):
+        with pytest.raises(ConfigError, match="workers"):
+            pool.resolve_workers(bad)
+
+
+def test_fleet_toml_workers_and_device_are_checked():
+    from conftest import fleet_toml
+
+    from fleet import config
+
+    for bad, what in (('workers = 0', "workers"), ('device = "gpu"', "device")):
+        with pytest.raises(ConfigError, match=what):
+            config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"], detector=bad), "t", ".")
+    c = config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"]), "t", ".")
+    assert c.detector.workers == "auto" and c.detector.device == "auto"
