@@ -149,10 +149,11 @@ class Robots:
 
 
 def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, seconds: float,
-             warm: float = 4.0, threads: int = 0) -> dict:
+             warm: float = 4.0, threads: int = 0, workers: int | str | None = None) -> dict:
     """Start ``n_detectors`` detectors, publish ``n_robots`` at ``rate`` for ``warm + seconds``; measure.
 
-    ``threads``: the backend's compute threads per detector (0 = library default: all cores).
+    ``threads``: the backend's compute threads per detector (0 = library default: all cores); ``workers``:
+    the service's comparison workers (None = fleet.toml's ``[detector] workers``, "auto": one process per core).
     """
     import msgspec
 
@@ -179,7 +180,7 @@ def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, 
     for i in range(n_detectors):
         ready = procs.SPAWN.Event()
         dets.append(procs.spawn(service.main, conf, f"d{i + 1}", None, name=f"d{i + 1}", ready_event=ready,
-                                service_conf={"handover_s": 0.5}))
+                                service_conf={"handover_s": 0.5, "workers": workers}))
         if not ready.wait(300):
             raise RuntimeError("detector did not start")
     with bus.open_session(bus.client_of(conf.bus)) as s:
@@ -200,6 +201,8 @@ def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, 
     ok = [r for r in got if r.report.status == "ok"]
     lat = [r.latency_ms for r in got]
     pipe = [r.report.timings_ms.get("pipeline_ms", float("nan")) for r in ok]
+    cpu = [r.report.timings_ms["cpu_ms"] for r in ok if "cpu_ms" in r.report.timings_ms]
+    confirmed = [r for r in ok if r.report.timings_ms.get("confirm_ms", 0.0) > 1.0]
     over = [r.latency_ms - r.report.timings_ms["pipeline_ms"] for r in ok if "pipeline_ms" in r.report.timings_ms]
     tm = [r.report.timings_ms for r in ok if "service_ms" in r.report.timings_ms]
     in_service = [t["service_ms"] - t["pipeline_ms"] for t in tm]  # decode, pose, store wait, report build
@@ -210,6 +213,9 @@ def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, 
         "lat_p50": float(np.percentile(lat, 50)) if lat else float("nan"),
         "lat_p95": float(np.percentile(lat, 95)) if lat else float("nan"),
         "pipe_p50": float(np.nanmedian(pipe)) if pipe else float("nan"),
+        "cpu_p50": float(np.median(cpu)) if cpu else float("nan"),
+        "cpu_mean": float(np.mean(cpu)) if cpu else float("nan"),
+        "share_confirmed": len(confirmed) / max(1, len(ok)),
         "over_p50": float(np.median(over)) if over else float("nan"),
         "in_service_p50": float(np.median(in_service)) if in_service else float("nan"),
         "store_wait_p50": float(np.median([t["store_wait_ms"] for t in tm])) if tm else float("nan"),
@@ -256,13 +262,25 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backend", default="xfeat-lighterglue")
     ap.add_argument("--seconds", type=float, default=20.0, help="measurement window per load point")
-    ap.add_argument("--robots", default="2,4,6,8,10", help="robot counts for the sustained-load ramp")
+    ap.add_argument("--robots", default="2,4,6,8,10",
+                    help="robot counts for the sustained-load ramp; one number (e.g. 8) = the acceptance run only")
+    ap.add_argument("--hz", type=float, default=1.0, help="frame rate of each robot (default: %(default)s)")
+    ap.add_argument("--workers", default="auto",
+                    help="detector comparison workers: auto (one process per core) or N (1 = in process)")
+    ap.add_argument("--baseline", action="store_true",
+                    help="also run the load with workers = 1 (the single-process path), interleaved, for the ratio")
+    ap.add_argument("--scaleout", action="store_true", help="also measure one vs two detector processes")
     ap.add_argument("--quick", action="store_true", help="store lookup only (no fleet)")
     args = ap.parse_args()
+    workers = args.workers if args.workers == "auto" else int(args.workers)
+
+    import os
 
     import torch
 
     torch.set_num_threads(2)
+    load0 = f"{os.getloadavg()[0]:.2f}"
+    accept: list[tuple[str, bool, str]] = []
     rows = []
     t_idx, t_ans = store_lookup()
     rows.append(("store lookup, 100 k keyframes: KeyframeIndex.query / ReferenceStore.answer (median)",
@@ -289,11 +307,13 @@ def main() -> int:
             try:
                 if not ready.wait(900):
                     raise RuntimeError("store did not start")
-                lat = run_load(conf, frames, poses, 1, 1, 1.0, args.seconds)
+                lat = run_load(conf, frames, poses, 1, 1, args.hz, args.seconds, workers=workers)
                 share = lat["over_p50"] / lat["pipe_p50"] * 100
                 rows.append(("latency frame → report, 1 robot at 1 Hz (p50 / p95)",
                              f"{lat['lat_p50']:.0f} / {lat['lat_p95']:.0f} ms", ""))
                 rows.append(("pipeline's own time per frame (p50, in the service)", f"{lat['pipe_p50']:.0f} ms", ""))
+                rows.append(("CPU per frame, 1 robot (p50 / mean; the worker's CPU time in extract + compare + "
+                             "confirmation)", f"{lat['cpu_p50']:.0f} / {lat['cpu_mean']:.0f} ms", "≤ 120 ms"))
                 rows.append(("bus + codec + sync + store query (p50 of latency − pipeline)",
                              f"{lat['over_p50']:.1f} ms = {share:.1f} %", "≤ 2 %"))
                 rows.append(("… of which: bus in + out and mailbox / in the service besides the pipeline "
@@ -302,34 +322,64 @@ def main() -> int:
                              f"{lat['store_wait_p50']:.1f} ms", ""))
                 sustained = 0
                 ramp = []
+                last = None
                 for n in counts:
-                    r = run_load(conf, frames, poses, n, 1, 1.0, args.seconds)
+                    if args.baseline:  # the single-process path under the same load, just before
+                        b = run_load(conf, frames, poses, n, 1, args.hz, args.seconds, workers=1)
+                        print(f"{n} robots, workers = 1: {b}", file=sys.stderr)
+                        rows.append((f"baseline: {n} robots at {args.hz:g} Hz, one worker in process (workers = 1): "
+                                     "reported / p95 latency / CPU per frame p50",
+                                     f"{b['share_reported'] * 100:.0f} % / {b['lat_p95']:.0f} ms / "
+                                     f"{b['cpu_p50']:.0f} ms", ""))
+                    r = last = run_load(conf, frames, poses, n, 1, args.hz, args.seconds, workers=workers)
                     ramp.append(f"{n}: {r['share_reported'] * 100:.0f} %, p95 {r['lat_p95']:.0f} ms")
                     print(f"{n} robots: {r}", file=sys.stderr)
-                    if r["share_reported"] >= 0.95 and r["lat_p95"] < 1000:
+                    if r["share_reported"] >= 0.95 and r["lat_p95"] <= 1000:
                         sustained = n
                     else:
                         break
-                rows.append(("robots sustained by one detector at 1 Hz each (≥ 95 % reported, p95 < 1 s)",
-                             f"{sustained}  ({'; '.join(ramp)})", "≥ 8"))
+                rows.append((f"robots sustained by one detector at {args.hz:g} Hz each (≥ 95 % reported, "
+                             f"p95 ≤ 1 s), workers = {args.workers}", f"{sustained}  ({'; '.join(ramp)})", "≥ 8"))
+                if last is not None:
+                    rows.append((f"… at {counts[-1] if sustained == counts[-1] else ramp[-1].split(':')[0]} robots: "
+                                 "CPU per frame p50 / mean, share of frames confirmed against a 2nd reference",
+                                 f"{last['cpu_p50']:.0f} / {last['cpu_mean']:.0f} ms, "
+                                 f"{last['share_confirmed'] * 100:.0f} %", ""))
+                accept = [
+                    (f"{counts[-1]} robots at {args.hz:g} Hz: ≥ 95 % of frames reported",
+                     last is not None and last["share_reported"] >= 0.95,
+                     f"{last['share_reported'] * 100:.1f} %" if last else "–"),
+                    (f"{counts[-1]} robots at {args.hz:g} Hz: p95 latency ≤ 1 s",
+                     last is not None and last["lat_p95"] <= 1000, f"{last['lat_p95']:.0f} ms" if last else "–"),
+                    ("CPU per frame ≤ 120 ms (1 robot, reference features cached, p50)", lat["cpu_p50"] <= 120,
+                     f"{lat['cpu_p50']:.0f} ms"),
+                    ("latency frame → report at 1 robot ≤ 250 ms (p50)", lat["lat_p50"] <= 250,
+                     f"{lat['lat_p50']:.0f} ms"),
+                ]
                 n_sat = nmax
-                one = run_load(conf, frames, poses, n_sat, 1, 1.0, args.seconds)
-                two = run_load(conf, frames, poses, n_sat, 2, 1.0, args.seconds, threads=max(1, cores // 2))
-                print(f"one: {one}\ntwo: {two}", file=sys.stderr)
-                rows.append((f"throughput, {n_sat} robots at 1 Hz: one detector (all {cores} cores) → two "
-                             f"detectors ({max(1, cores // 2)} thread(s) each)",
-                             f"{one['reported_fps']:.2f} → {two['reported_fps']:.2f} reports/s "
-                             f"(× {two['reported_fps'] / max(1e-9, one['reported_fps']):.2f})",
-                             "≥ 1.8 where cores allow"))
+                if args.scaleout or len(counts) > 1:
+                    one = run_load(conf, frames, poses, n_sat, 1, args.hz, args.seconds, workers=1)
+                    two = run_load(conf, frames, poses, n_sat, 2, args.hz, args.seconds, threads=max(1, cores // 2),
+                                   workers=1)
+                    print(f"one: {one}\ntwo: {two}", file=sys.stderr)
+                    rows.append((f"throughput, {n_sat} robots at {args.hz:g} Hz: one detector, one worker (all "
+                                 f"{cores} cores) → two detectors ({max(1, cores // 2)} thread(s) each)",
+                                 f"{one['reported_fps']:.2f} → {two['reported_fps']:.2f} reports/s "
+                                 f"(× {two['reported_fps'] / max(1e-9, one['reported_fps']):.2f})",
+                                 "≥ 1.8 where cores allow"))
             finally:
                 procs.stop([st], timeout=20)
     import os
 
-    print(f"\nbackend `{args.backend}`, {os.cpu_count()} CPU cores; "
-          f"`python benchmarks/bench_fleet.py --backend {args.backend} --seconds {args.seconds:g}`\n")
+    print(f"\nbackend `{args.backend}`, {os.cpu_count()} CPU cores, load average before "
+          f"{load0}, after {os.getloadavg()[0]:.2f}; `python benchmarks/bench_fleet.py {' '.join(sys.argv[1:])}`\n")
     print("| measure | value | target |\n|---|---|---|")
     for name, value, target in rows:
         print(f"| {name} | {value} | {target} |")
+    if not args.quick:
+        print("\nacceptance (issue 10):")
+        for what, ok, value in accept:
+            print(f"  {'✓' if ok else '✗'} {what}: {value}")
     return 0
 
 

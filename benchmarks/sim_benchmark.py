@@ -74,7 +74,7 @@ def methods(backends: list[str] | None) -> list[tuple[str, str, str | None]]:
 
 
 def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, limit: int, threads: int,
-           sweep: int) -> dict[str, Any]:
+           sweep: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Evaluate one method on every dataset in this process; pooled and per-dataset numbers."""
     import cv2
     import torch
@@ -87,7 +87,7 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
     cv2.setNumThreads(threads)
     conf = {"preset": preset, "backend": backend, "limit": limit, "progress": False, "delta_subset": sweep,
             "panels": 6}
-    pconf: dict[str, Any] = {}
+    pconf: dict[str, Any] = dict(extra or {})  # --conf: pipeline settings over the preset's (a variant)
     if "+" in preset:  # "paper+regions": a preset with another segmenter
         preset, seg = preset.split("+", 1)
         pconf["segmenter"] = seg
@@ -192,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch / OpenCV threads per process (2 oversubscribed a shared 2-core machine badly)")
     ap.add_argument("--sweep", type=int, default=0, help="frames per dataset for the F1-vs-Δ sweep (0 = none)")
+    ap.add_argument("--conf", default=None, metavar="JSON",
+                    help="pipeline settings merged over every method's preset (a variant, e.g. "
+                         "'{\"backend_conf\": {\"depth_confidence\": 0.95}}'); labels gain the JSON")
     ap.add_argument("--worker", nargs=2, metavar=("PRESET", "BACKEND"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     sites = parse_sites(args.sites, args.seed)
@@ -199,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         preset, backend = args.worker
         r = worker(preset, None if backend == "-" else backend, datasets, args.out / f"{preset}-{backend}",
-                   args.limit, args.threads, args.sweep)
+                   args.limit, args.threads, args.sweep, json.loads(args.conf) if args.conf else None)
         print(json.dumps(r, default=str))
         return 0
     args.data.mkdir(parents=True, exist_ok=True)
@@ -218,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                "--out", str(args.out), "--sites", args.sites, "--seed", str(args.seed), "--frames", str(args.frames),
                "--limit", str(args.limit),
                "--threads", str(args.threads), "--sweep", str(args.sweep)]
+        cmd += ["--conf", args.conf] if args.conf else []
         p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
         if p.returncode != 0:
             results[label] = {"available": False, "reason": f"crashed: {p.stderr.strip().splitlines()[-1:]}"}
@@ -225,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             results[label] = json.loads(p.stdout.strip().splitlines()[-1])
         results[label]["method_wall_s"] = time.perf_counter() - t
+        if args.conf:
+            results[f"{label} {args.conf}"] = results.pop(label)
         print(f"{label}: {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
     n = max((r["pooled"]["frames"] for r in results.values() if r.get("available")), default=0)
     command = "python benchmarks/sim_benchmark.py " + shlex.join(argv if argv is not None else sys.argv[1:])

@@ -71,6 +71,11 @@ def store_calibration(site: str) -> str:
     return f"{_base(site)}/store/calibration"
 
 
+def fleet_status(site: str) -> str:
+    """Where ``fleetwatch up`` says what the fleet is doing (``FleetStatus``: preparing, running)."""
+    return f"{_base(site)}/fleet/status"
+
+
 # Wildcard selectors for subscribers.
 def robot_all(site: str, robot_id: str) -> str:
     return f"{_base(site)}/{check_chunk(robot_id, 'robot_id')}/**"

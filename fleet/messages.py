@@ -96,6 +96,20 @@ class Stats(msgspec.Struct, tag="stats"):
     schema: int = SCHEMA_VERSION
 
 
+class FleetStatus(msgspec.Struct, tag="fleetstatus"):
+    """What the fleet as a whole is doing (``keys.fleet_status``), for the monitor's "preparing" banner.
+
+    ``state``: ``preparing`` (first start: clean run, reference features, calibration, workers) or ``running``;
+    ``step`` names the slow step, ``done`` / ``total`` its progress (total 0 = unknown)."""
+
+    state: str
+    step: str = ""
+    done: int = 0
+    total: int = 0
+    stamp: float = 0.0
+    schema: int = SCHEMA_VERSION
+
+
 class ReferenceQuery(msgspec.Struct, tag="refquery"):
     """Ask the store for reference keyframes near a camera pose."""
 
@@ -128,7 +142,7 @@ class ReferenceReply(msgspec.Struct, tag="refreply"):
     schema: int = SCHEMA_VERSION
 
 
-Message = Frame | PoseMsg | AnomalyReport | Stats | ReferenceQuery | ReferenceReply
+Message = Frame | PoseMsg | AnomalyReport | Stats | FleetStatus | ReferenceQuery | ReferenceReply
 
 
 class MessageError(ValueError):

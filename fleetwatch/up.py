@@ -116,11 +116,72 @@ class _Printer:
                 print(line, file=self.out, flush=True)
 
 
+class Startup:
+    """What a (first) start is doing, told as it happens: a console line when a slow step begins, every
+    ``every_s`` seconds while it runs (done / total, elapsed, time left) and when it ends — and the same as a
+    ``FleetStatus`` ("preparing", then "running") on the bus, which the monitor shows from its first seconds."""
+
+    def __init__(self, out: TextIO, session: Any = None, site: str = "", every_s: float = 3.0) -> None:
+        self.out, self.every_s = out, every_s
+        self._pub = None
+        if session is not None:
+            from fleet import keys
+
+            self._pub = session.declare_publisher(keys.fleet_status(site))
+        self._step = ""
+        self._t_step = self._t_line = self._t_pub = time.monotonic()
+        self._last: tuple[str, int, int] = ("", 0, 0)
+
+    def _publish(self, state: str, step: str, done: int, total: int) -> None:
+        if self._pub is None:
+            return
+        try:
+            self._pub.put(messages.encode(messages.FleetStatus(state, step, done, total, time.time())))
+        except Exception:  # noqa: BLE001 - the banner is advice: never stop the start for it
+            log.debug("publishing the fleet status failed", exc_info=True)
+
+    def step(self, step: str, done: int = 0, total: int = 0) -> None:
+        """Progress of ``step``; prints when it begins, ends, or ``every_s`` has passed."""
+        now = time.monotonic()
+        new = step != self._step
+        if new:
+            self._step, self._t_step = step, now
+        finished = total > 0 and done >= total
+        if new or finished or now - self._t_line >= self.every_s:
+            self._t_line = now
+            el = now - self._t_step
+            if total > 0:
+                left = f", about {el / done * (total - done):.0f} s left" if 0 < done < total and el > 1 else ""
+                line = f"  {step}: {done}/{total} ({100 * done / total:.0f} %), {el:.0f} s{left}"
+            else:
+                line = f"  {step} … {el:.0f} s"
+            print(line, file=self.out, flush=True)
+        if new or finished or now - self._t_pub >= 0.5:  # the monitor's banner: twice a second at most
+            self._t_pub = now
+            self._publish("preparing", step, done, total)
+        self._last = (step, done, total)
+
+    def running(self) -> None:
+        self._publish("running", "", 0, 0)
+
+    def close(self) -> None:
+        if self._pub is not None:
+            try:
+                self._pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+            self._pub = None
+
+
 def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = None, monitor: bool = True,
          sim_site: str = "demo", seed: int = 0, clean_duration: float | None = None, out: TextIO = sys.stdout,
          startup_timeout: float = 600.0, robots: bool = True, detectors: int = 1) -> int:
-    """Run the local fleet until ``stop_event``, ``duration`` seconds, or a child's death (→ 1)."""
+    """Run the local fleet until ``stop_event``, ``duration`` seconds, or a child's death (→ 1).
+
+    Start order: router, monitor (reachable at once, "preparing" until the fleet runs), clean run, store
+    (features and calibration, with progress), detectors, robots."""
     import importlib.util
+    import queue as queue_mod
 
     from fleet import bus, keys
     from fleetwatch import procs
@@ -131,7 +192,9 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
         raise ConfigError(f"--detectors {detectors}: expected at least 1")
     conf = router_conf(conf)
     stop_event = stop_event or threading.Event()
-    runs = clean_runs(conf, sim_site, seed, clean_duration, out)
+    if conf.store.runs:  # listed runs that do not exist: an error before anything starts
+        clean_runs(conf, sim_site, seed, clean_duration, out)
+    t_start = time.monotonic()
     # the router only listens: ``bus.connect`` is where the *clients* (children, other hosts) join it
     with bus.open_router(conf.bus) as router:
         if any(e.endswith(":0") for e in conf.bus.listen):  # the children join the port the system bound
@@ -139,31 +202,11 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
         print(f"router listening on {', '.join(conf.bus.listen)} (site {conf.site!r})", file=out, flush=True)
         printer = _Printer(out)
         sub = router.declare_subscriber(keys.all_anomalies(conf.site), printer)
+        startup = Startup(out, router, conf.site)
         children: list[tuple[Any, Any]] = []
-        reason = "stopped"
+        reason = "ready"
         try:
-            from store import serve
-
-            ready = procs.SPAWN.Event()
-            children.append(procs.spawn(serve.main, conf, [str(p) for p in runs], name="store", ready_event=ready))
-            print(f"store: loading the clean run, extracting reference features ({conf.detector.backend}) and "
-                  "self-calibrating Δ — cached beside the run, so only the first start is slow …", file=out, flush=True)
-            reason = _wait_ready(ready, children, stop_event, startup_timeout, "store")
-            if reason == "ready":
-                print("store: ready", file=out, flush=True)
-            if reason == "ready":
-                from detector import service
-
-                for i in range(detectors):  # several share the robots (rendezvous hashing, hand-over)
-                    ready = procs.SPAWN.Event()
-                    did = f"d{i + 1}"
-                    children.append(procs.spawn(service.main, conf, did, None, name=f"detector-{did}",
-                                                ready_event=ready))
-                    reason = _wait_ready(ready, children, stop_event, startup_timeout, f"detector {did}")
-                    if reason != "ready":
-                        break
-                    print(f"detector {did}: up", file=out, flush=True)
-            if reason == "ready" and monitor:
+            if monitor:  # first: the page is reachable while the rest prepares
                 if importlib.util.find_spec("monitor.server") is None:
                     print("monitor: not installed in this build; skipping", file=out, flush=True)
                 else:
@@ -174,7 +217,56 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
                     children.append(procs.spawn(server.main, conf, name="monitor", ready_event=ready, url_out=url))
                     reason = _wait_ready(ready, children, stop_event, 60.0, "monitor")
                     if reason == "ready":
-                        print(f"monitor: {url.get(timeout=5)}", file=out, flush=True)
+                        print(f"monitor: {url.get(timeout=5)} (shows \"preparing\" until the fleet runs)", file=out,
+                              flush=True)
+            runs: list[Path] = []
+            if reason == "ready":
+                startup.step("clean run")
+                runs = clean_runs(conf, sim_site, seed, clean_duration, out)
+            if reason == "ready":
+                from store import serve
+
+                ready = procs.SPAWN.Event()
+                progress = procs.SPAWN.Queue(1000)
+                children.append(procs.spawn(serve.main, conf, [str(p) for p in runs], name="store", ready_event=ready,
+                                            progress_out=progress))
+                print(f"store: loading the clean run, extracting reference features ({conf.detector.backend}) and "
+                      "self-calibrating Δ — cached beside the run, so only the first start is slow …", file=out,
+                      flush=True)
+                startup.step("store: starting")
+
+                def drain() -> None:
+                    while True:
+                        try:
+                            step, done, total = progress.get_nowait()
+                        except queue_mod.Empty:
+                            break
+                        startup.step(f"store: {step}", done, total)
+                    startup.step(startup._last[0], startup._last[1], startup._last[2])  # the every-few-seconds line
+
+                reason = _wait_ready(ready, children, stop_event, startup_timeout, "store", poll=drain)
+                if reason == "ready":
+                    print("store: ready", file=out, flush=True)
+            if reason == "ready":
+                from detector import service
+                from detector.pool import usable_cores
+
+                # detectors on this host share its cores: each gets its share of comparison workers
+                sconf = None if detectors == 1 else {"workers": max(1, usable_cores() // detectors)}
+                for i in range(detectors):  # several share the robots (rendezvous hashing, hand-over)
+                    ready = procs.SPAWN.Event()
+                    did = f"d{i + 1}"
+                    children.append(procs.spawn(service.main, conf, did, None, name=f"detector-{did}",
+                                                ready_event=ready, service_conf=sconf))
+                    startup.step(f"detector {did}: loading models and comparison workers")
+                    reason = _wait_ready(ready, children, stop_event, startup_timeout, f"detector {did}",
+                                         poll=lambda s=startup: s.step(s._last[0]))
+                    if reason != "ready":
+                        break
+                    print(f"detector {did}: up", file=out, flush=True)
+            if reason == "ready":
+                print(f"ready in {time.monotonic() - t_start:.0f} s", file=out, flush=True)
+                startup.running()
             if reason == "ready" and not robots:
                 print("no simulated robots (--no-robots): robots join at "
                       f"{', '.join(conf.bus.connect or conf.bus.listen)}; Ctrl-C stops", file=out, flush=True)
@@ -203,14 +295,18 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
             for g in (0, 1, 2):  # each group stops (and is waited for) before the next is told to
                 codes += procs.stop([pe for pe in order if group(pe) == g], timeout=15.0)
             sub.undeclare()
+            startup.close()
         print(f"stopped ({reason}): {printer.reports} reports, {printer.anomalous} with anomalies; "
               f"children exited {dict(zip([p.name for p, _ in order], codes, strict=True))}", file=out, flush=True)
     return 0 if reason in ("stopped", "duration") else 1
 
 
-def _wait_ready(ready: Any, children: list, stop_event: Any, timeout: float, what: str) -> str:
+def _wait_ready(ready: Any, children: list, stop_event: Any, timeout: float, what: str,
+                poll: Any = None) -> str:
     end = time.monotonic() + timeout
     while not ready.wait(0.2):
+        if poll is not None:
+            poll()
         if stop_event.is_set():
             return "stopped"
         for p, _ in children:
@@ -218,6 +314,8 @@ def _wait_ready(ready: Any, children: list, stop_event: Any, timeout: float, wha
                 return f"{p.name} exited with code {p.exitcode} during start-up"
         if time.monotonic() > end:
             return f"{what} not ready after {timeout:.0f} s"
+    if poll is not None:
+        poll()
     return "ready"
 
 

@@ -319,27 +319,45 @@ class ReferenceStore:
         pairs = [(frames[i], frames[j]) for i, j in chosen if frames[j].stamp > frames[i].stamp]
         return pairs, rule
 
-    def prepare(self, name: str, stop_event: Any = None) -> bool:
+    def prepare(self, name: str, stop_event: Any = None, progress: Any = None) -> bool:
         """Extract every keyframe's features and calibrate every camera for ``name`` (then cache).
 
-        Returns False when ``stop_event`` interrupted it (what was extracted is cached all the same).
+        ``progress(step, done, total)`` is told after every keyframe and calibration (the first start of
+        ``fleetwatch up`` shows it). Returns False when ``stop_event`` interrupted it (what was extracted is
+        cached all the same).
         """
         t0 = time.perf_counter()
         last_log = t0
-        for cam, frames in self.by_camera.items():
-            for i, f in enumerate(frames):
+        total = len(self)
+        done = 0
+
+        def tell(step: str, i: int, n: int) -> None:
+            if progress is not None:
+                try:
+                    progress(step, i, n)
+                except Exception:  # noqa: BLE001 - a broken progress sink must not stop the store
+                    log.debug("progress sink failed", exc_info=True)
+
+        for frames in self.by_camera.values():
+            for f in frames:
                 if stop_event is not None and stop_event.is_set():
                     self.save_cache()
                     return False
                 self.features(name, [f])
+                done += 1
+                tell(f"reference features ({name})", done, total)
                 self.save_cache(min_interval_s=30.0)  # an interrupted first start keeps what it extracted
-                if time.perf_counter() - last_log > 10.0:
+                if time.perf_counter() - last_log > 3.0:
                     last_log = time.perf_counter()
-                    log.info("camera %s: features of %d/%d keyframes", cam, i + 1, len(frames))
+                    log.info("reference features (%s): %d/%d keyframes, %.0f s", name, done, total,
+                             last_log - t0)
             self.save_cache()
             if stop_event is not None and stop_event.is_set():
                 return False
+        for i, cam in enumerate(self.by_camera):
+            tell(f"self-calibrating Δ and eps ({name})", i, len(self.by_camera))
             self.calibration(cam, name)
+            tell(f"self-calibrating Δ and eps ({name})", i + 1, len(self.by_camera))
         log.info("backend %s ready for %d keyframes in %.1f s", name, len(self), time.perf_counter() - t0)
         return True
 
@@ -432,8 +450,12 @@ def _reply_calibration(store: ReferenceStore, query: Any, default_backend: str) 
 def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event: Any = None, *,
          serve_conf: dict[str, Any] | None = None, ready_event: Any = None, session: Any = None,
          connect: Sequence[str] | None = None, listen: Sequence[str] | None = None,
-         store: ReferenceStore | None = None, pipeline_factory: Any = None) -> int:
+         store: ReferenceStore | None = None, pipeline_factory: Any = None, progress_out: Any = None) -> int:
     """Serve the clean runs until ``stop_event``; ``ready_event`` is set once queries are answered.
+
+    ``progress_out`` (anything with ``put_nowait``, e.g. a multiprocessing queue) gets ``(step, done,
+    total)`` tuples while the runs load and the features and calibration are prepared; a full queue drops
+    them (progress is advice, never a reason to wait).
 
     ``runs`` default to ``store.runs`` of the config (relative to ``store.root``). A given ``session`` is
     used as is (not closed); otherwise the bus is joined (``bus.join`` with ``connect`` / ``listen``) once
@@ -444,15 +466,28 @@ def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event
 
     stop_event = stop_event or threading.Event()
     sconf = merge_conf(default_conf, serve_conf, "store serve")
+
+    def progress(step: str, done: int, total: int) -> None:
+        if progress_out is not None:
+            try:
+                progress_out.put_nowait((step, int(done), int(total)))
+            except Exception:  # noqa: BLE001 - queue.Full and friends: drop this update
+                pass
+
     if store is None:
         paths = [Path(p) for p in runs] if runs else [conf.path(conf.store.root) / r for r in conf.store.runs]
         if not paths:
             raise ConfigError("store serve: no clean run given (--run FILE.mcap or store.runs in fleet.toml)")
         frames: list[RefFrame] = []
-        for p in paths:
+        for i, p in enumerate(paths):
+            progress("loading the clean runs", i, len(paths))
             frames += load_run(p, conf, sconf["max_pose_gap_s"])
+        progress("loading the clean runs", len(paths), len(paths))
         store = ReferenceStore(frames, conf, sconf, pipeline_factory)
-    if sconf["eager"] and not store.prepare(conf.detector.backend, stop_event):
+        if sconf["eager"]:
+            progress(f"loading the {conf.detector.backend} models", 0, 0)
+            store.backend(conf.detector.backend)  # the models load now, under their own progress step
+    if sconf["eager"] and not store.prepare(conf.detector.backend, stop_event, progress):
         log.info("store stopped while preparing features")
         return 0
     pool = ThreadPoolExecutor(max_workers=int(sconf["workers"]), thread_name_prefix="store-query")
