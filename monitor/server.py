@@ -167,6 +167,8 @@ class Monitor:
         self._dirty_robots: set[str] = set()
         self._threads: list[threading.Thread] = []
         self._last_warn: dict[str, float] = {}
+        # what ``fleetwatch up`` says the fleet is doing (``FleetStatus``): the page's "preparing" banner
+        self.fleet: dict[str, Any] | None = None
 
     # -------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -257,6 +259,20 @@ class Monitor:
                 if cam not in r.cameras:
                     r.cameras.append(cam)
             self._dirty_robots.add(msg.robot_id)
+
+    def on_fleet_status(self, key: str, payload: bytes) -> None:
+        """``FleetStatus`` from ``fleetwatch up``: "preparing" (step, progress) until the fleet runs."""
+        from fleet.messages import FleetStatus, MessageError, decode
+
+        try:
+            msg = decode(payload, FleetStatus)
+        except MessageError as e:
+            self._malformed(key, "fleet status", e)
+            return
+        with self.lock:
+            self.fleet = {"state": msg.state, "step": msg.step, "done": msg.done, "total": msg.total,
+                          "stamp": msg.stamp}
+        self.broker.publish("status", self.status())
 
     def on_alive(self, key: str, alive: bool) -> None:
         from fleet import keys
@@ -400,7 +416,8 @@ class Monitor:
     def status(self) -> dict[str, Any]:
         with self.lock:
             counters = dict(self.counters)
-        return {"site": self.site, "counters": counters, "incidents": self.db.count_incidents(),
+            fleet = None if self.fleet is None else dict(self.fleet)
+        return {"site": self.site, "fleet": fleet, "counters": counters, "incidents": self.db.count_incidents(),
                 "database": self.db.path,
                 "started_at": self.started_at, "now": time.time(), "queue": self._queue.qsize(),
                 "clients": self.broker.n_clients}
@@ -711,6 +728,7 @@ def main(conf: FleetConfig, stop_event: Any = None, ready_event: Any = None,
                     session.declare_subscriber(keys.all_anomalies(site), cb(mon.on_anomaly)),
                     session.declare_subscriber(keys.all_poses(site), cb(mon.on_pose)),
                     session.declare_subscriber(keys.all_stats(site), cb(mon.on_stats)),
+                    session.declare_subscriber(keys.fleet_status(site), cb(mon.on_fleet_status)),
                     session.liveliness().declare_subscriber(keys.all_robots_alive(site), alive_cb, history=True),
                 ]
                 http_thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},

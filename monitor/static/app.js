@@ -100,6 +100,14 @@ const freshIds = new Set();
 function setStatus(st) {
   state.status = st;
   $("[data-testid=site-name]").textContent = st.site ? `site ${st.site}` : "";
+  // "preparing" while `fleetwatch up` builds the clean run, reference features, calibration and workers
+  const banner = $("[data-testid=preparing]");
+  const f = st.fleet;
+  banner.hidden = !(f && f.state === "preparing");
+  if (!banner.hidden) {
+    const pct = f.total > 0 ? ` ${f.done}/${f.total} (${Math.round((100 * f.done) / f.total)} %)` : "";
+    banner.querySelector(".label").textContent = `preparing: ${f.step}${pct}`;
+  }
 }
 
 // ------------------------------------------------------------------------------------------ live stream
