@@ -53,7 +53,9 @@ class PipelineLike(Protocol):
     def extract(self, image: np.ndarray) -> Features: ...
 
     def compare(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
-                query_feats: Features | None, delta: float, eps: float | None = None) -> Report: ...
+                query_feats: Features | None, delta: float, eps: float | None = None) -> Report:
+        """A pipeline whose ``wants_dense`` is true also takes ``ref_dense=`` (the store's dense map)."""
+        ...
 
 
 def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
@@ -217,11 +219,15 @@ class FrameComparison:
         except images.ImageError as e:
             return fail(f"corrupt image: {e}")
 
+        # the references' dense maps come from the store (computed once per keyframe) when the pipeline uses
+        # them: the best candidate's, and the next one's when confirmation may compare with it
+        n_dense = (2 if self.sc["confirm"] else 1) if getattr(pipeline, "wants_dense", False) else 0
+
         def ask(p: Pose) -> tuple[Iterable[zenoh.Reply] | None, str]:
             return self.store.ask(messages.ReferenceQuery(
                 frame.robot_id, frame.camera, p, top_k=max(1, self.conf.store.top_k),
                 max_distance=self.conf.detector.max_distance, max_angle_deg=self.conf.detector.max_angle_deg,
-                backend=backend))
+                backend=backend, dense=n_dense))
 
         # Overlap the waits with the vision work: when the pose is known already, the store query flies
         # while the query's features are extracted; otherwise extraction (which needs no pose) goes first
@@ -255,6 +261,8 @@ class FrameComparison:
             if ref is None:
                 return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend)
             rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
+            if kf.dense is not None:
+                return pipeline.compare(ref, img, rf, qf, delta, eps=reply.eps, ref_dense=kf.dense)
             return pipeline.compare(ref, img, rf, qf, delta, eps=reply.eps)
 
         best = reply.candidates[0]

@@ -29,6 +29,7 @@ import numpy as np
 
 from detector.features import BACKENDS, Backend, FeatureError, Features, Matches, WeightsError, as_gray
 from fleet.conf import ConfigError
+from fleet.features import DenseFeatures
 
 if TYPE_CHECKING:
     import torch
@@ -368,13 +369,14 @@ class XFeatLighterGlue(_LightGlueBackend):
         feats = F.normalize(raw.float(), dim=1)
         return DenseMap(np.ascontiguousarray(feats[0].cpu().numpy(), np.float32), size)
 
-    def extract_dense(self, image: np.ndarray) -> tuple[Features, Any]:
-        """``extract`` and ``dense`` of one image from **one** forward pass of the network.
+    def extract_dense(self, image: np.ndarray) -> tuple[Features, DenseFeatures]:
+        """``extract`` and the raw dense map of one image from **one** forward pass of the network.
 
         Both run XFeat's backbone on the same input (``_prepare``, then kornia's resize to multiples of 32,
         which ``dense`` repeats), so the backbone's descriptor output that ``detectAndCompute`` computes is
-        kept (a forward hook) and normalised as ``dense`` does: the results equal the two separate calls, at
-        the cost of one pass (measured: −34 ms CPU per query frame at 640×480, one thread)."""
+        kept (a forward hook); ``dense_map`` of it equals ``dense(image)``, at the cost of one pass (measured:
+        −34 ms CPU per query frame at 640×480, one thread). The map is returned as the network gave it
+        (``DenseFeatures``: bfloat16 under bf16 autocast), so the store can send it on to detectors."""
         import torch
 
         tensor, (sx, sy), (w, h) = self._prepare(image, rgb=False)
@@ -387,7 +389,24 @@ class XFeatLighterGlue(_LightGlueBackend):
                 kpts, scores, desc = self._detect(tensor.to(self.device))
         finally:
             handle.remove()
-        return self._features(kpts, scores, desc, (sx, sy), (w, h)), self._dense_map(kept[0], size)
+        raw = kept[0][0].detach().cpu().contiguous()
+        if raw.dtype == torch.bfloat16:
+            blob = DenseFeatures(raw.view(torch.int16).numpy().copy(), "bfloat16", size, self.name)
+        else:
+            blob = DenseFeatures(raw.float().numpy().copy(), "float32", size, self.name)
+        return self._features(kpts, scores, desc, (sx, sy), (w, h)), blob
+
+    def dense_map(self, blob: DenseFeatures) -> Any:
+        """The normalised ``DenseMap`` of a raw map from ``extract_dense`` (this process's or the store's)."""
+        import torch
+
+        if blob.backend != self.name or blob.dtype not in ("bfloat16", "float32") or blob.raw.ndim != 3:
+            raise FeatureError(f"dense map of backend {blob.backend!r} ({blob.dtype}, shape {blob.raw.shape}) "
+                               f"does not fit {self.name}")
+        t = torch.from_numpy(np.ascontiguousarray(blob.raw))
+        if blob.dtype == "bfloat16":
+            t = t.view(torch.bfloat16)
+        return self._dense_map(t[None], (int(blob.size[0]), int(blob.size[1])))
 
 
 class AlikedLightGlue(_LightGlueBackend):

@@ -50,6 +50,7 @@ from detector.evidence import change_map, colour_corrected
 from detector.features import Backend, FeatureError, Features, Matches, get_backend
 from detector.regions import DEFAULT_CONF as REGIONS_CONF
 from fleet.conf import ConfigError, merge_conf
+from fleet.features import DenseFeatures
 from fleet.geometry import box_iou
 from fleet.report import Region, RegionKind, Report, cannot_compare
 
@@ -380,28 +381,41 @@ class Pipeline:
 
         return default_delta(self.backend)
 
+    @property
+    def wants_dense(self) -> bool:
+        """Whether this pipeline uses the backend's dense maps (the parallax method, a backend that has them):
+        then a reference's map from the store (``compare(..., ref_dense=)``) saves a network pass."""
+        return self.conf["method"] == "parallax" and hasattr(self.backend, "dense_map")
+
     def extract(self, image: np.ndarray | str | Path) -> Features:
         """The backend's features of ``image``. A backend that computes its dense map in the same forward
         pass (``extract_dense``) leaves that map in the dense cache, so the comparisons of this image with
         its references (``_compare_parallax``) do not run the network again: the same result, one pass."""
+        return self.extract_with_dense(image)[0]
+
+    def extract_with_dense(self, image: np.ndarray | str | Path) -> tuple[Features, DenseFeatures | None]:
+        """``extract`` plus the raw dense map of the same pass (None when this pipeline uses none): the store
+        keeps a reference's map to send with it."""
         image = _validate_image(image, "input")
-        both = getattr(self.backend, "extract_dense", None)
-        if both is None or self.conf["method"] != "parallax":
-            return self.backend.extract(image)
-        feats, dense = both(image)
-        self.remember_dense(image, dense)
-        return feats
+        if not self.wants_dense or not hasattr(self.backend, "extract_dense"):
+            return self.backend.extract(image), None
+        feats, blob = self.backend.extract_dense(image)
+        self.remember_dense(image, self.backend.dense_map(blob))
+        return feats, blob
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
-                query_feats: Features | None = None, delta: float | None = None, eps: float | None = None) -> Report:
+                query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
+                ref_dense: DenseFeatures | None = None) -> Report:
         """Compare ``query_image`` with ``ref_image`` (BGR/grey arrays or paths); see the module docstring.
 
-        ``delta`` / ``eps``: the camera's calibrated Δ and DBSCAN eps (the store's); None = the configured ones."""
-        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps)[0]
+        ``delta`` / ``eps``: the camera's calibrated Δ and DBSCAN eps (the store's); None = the configured ones.
+        ``ref_dense``: the reference's raw dense map from the store (``extract_with_dense``), used as the
+        reference's map instead of running the network on it (the same map)."""
+        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense)[0]
 
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
-                       query_feats: Features | None = None, delta: float | None = None, eps: float | None = None
-                       ) -> tuple[Report, Trace]:
+                       query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
+                       ref_dense: DenseFeatures | None = None) -> tuple[Report, Trace]:
         """``compare`` plus the intermediate results (for the panel)."""
         c = self.conf
         trace = Trace()
@@ -419,6 +433,12 @@ class Pipeline:
         qh, qw = query.shape[:2]
         fields["image_size"] = (qw, qh)
         rh, rw = ref.shape[:2]
+        if ref_dense is not None and (rw, rh) == (qw, qh) and self.wants_dense and ref_dense.backend == \
+                self.backend.name:
+            try:
+                self.remember_dense(ref, self.backend.dense_map(ref_dense))
+            except FeatureError as e:  # a map that does not fit: the network computes the reference's own
+                log.warning("reference dense map not used: %s", e)
         if (rw, rh) != (qw, qh):
             if abs(np.log((rw / rh) / (qw / qh))) > np.log(1.1):
                 return cannot_compare(

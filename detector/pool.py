@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from detector.features import Backend, FeatureError, Features, Matches
 from fleet.conf import ConfigError
+from fleet.features import DenseFeatures
 
 if TYPE_CHECKING:
     from fleet.config import FleetConfig
@@ -92,7 +93,8 @@ def _serve(conn: Any, conf: FleetConfig, threads: int) -> None:
         from detector.factory import build_pipeline
 
         pipe = build_pipeline(conf, threads=threads)
-        conn.send(("ready", pipe.backend.name, pipe.backend.settings()))
+        conn.send(("ready", pipe.backend.name, {"settings": pipe.backend.settings(),
+                                                "wants_dense": bool(getattr(pipe, "wants_dense", False))}))
     except Exception as e:  # noqa: BLE001 - report why, the parent raises it
         conn.send(("error", f"{type(e).__name__}: {e}", None))
         return
@@ -128,6 +130,7 @@ class WorkerPipeline:
         self._proc: Any = None
         self._conn: Any = None
         self.backend: Backend | None = None
+        self.wants_dense = False  # the worker's pipeline uses dense maps (the store then sends the references')
         self.cpu_total_ms = 0.0  # CPU time of the worker process spent in calls (its one thread)
         self.restarts = 0
         if start:
@@ -154,7 +157,7 @@ class WorkerPipeline:
                 self.close()
                 raise WorkerError(f"{self.name} not ready after {self.start_timeout_s:.0f} s")
         try:
-            kind, name, settings = self._conn.recv()
+            kind, name, info = self._conn.recv()
         except (EOFError, OSError) as e:
             raise WorkerError(f"{self.name} died while starting ({e})") from e
         if kind != "ready":
@@ -162,7 +165,8 @@ class WorkerPipeline:
             if name.startswith("ConfigError: "):
                 raise ConfigError(name[len("ConfigError: "):])
             raise WorkerError(f"{self.name} could not build its pipeline: {name}")
-        self.backend = RemoteBackend(name, settings)
+        self.backend = RemoteBackend(name, info["settings"])
+        self.wants_dense = bool(info["wants_dense"])
 
     def close(self) -> None:
         """Stop the child (it finishes the call in flight first), then reap it."""
@@ -211,8 +215,9 @@ class WorkerPipeline:
         return self._call("extract", image)
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
-                query_feats: Features | None = None, delta: float | None = None, eps: float | None = None) -> Report:
-        return self._call("compare", ref_image, query_image, ref_feats, query_feats, delta, eps)
+                query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
+                ref_dense: DenseFeatures | None = None) -> Report:
+        return self._call("compare", ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense)
 
     def cpu_ms(self) -> float:
         """CPU ms the worker process has spent in calls so far (differences give one frame's cost)."""

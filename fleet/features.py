@@ -61,6 +61,26 @@ class Features(msgspec.Struct):
         return _FEATURES_DECODER.decode(data)
 
 
+class DenseFeatures(msgspec.Struct):
+    """A backend's dense descriptor map as its network returned it, before normalisation, so that the
+    receiver normalises it exactly as the backend does (``detector.learned``): ``raw`` [C x h x w] of
+    ``dtype`` ("float32", or "bfloat16" kept as its int16 bit pattern: numpy has no bfloat16), for a network
+    input of ``size`` (w, h) px. The store sends it with a reference keyframe, so a detector does not run
+    the network on the reference again for every comparison."""
+
+    raw: np.ndarray
+    dtype: str
+    size: tuple[int, int]
+    backend: str
+
+    def to_bytes(self) -> bytes:
+        return ENCODER.encode(self)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> DenseFeatures:
+        return decoder(DenseFeatures).decode(data)
+
+
 class Matches(msgspec.Struct):
     """Mutual matches between a reference and a query image with a confidence in [0, 1] each."""
 

@@ -21,7 +21,7 @@ from typing import Literal
 
 import msgspec
 
-from fleet.features import ENCODER, Features, decoder
+from fleet.features import ENCODER, DenseFeatures, Features, decoder
 from fleet.geometry import CameraModel, Pose
 from fleet.report import Report, ReportV1
 
@@ -120,6 +120,7 @@ class ReferenceQuery(msgspec.Struct, tag="refquery"):
     max_distance: float = 1.0
     max_angle_deg: float = 30.0
     backend: str = ""  # features of this backend are returned with each candidate
+    dense: int = 0  # the first this many candidates also carry the backend's dense map (if it has one)
     schema: int = SCHEMA_VERSION
 
 
@@ -132,6 +133,7 @@ class Keyframe(msgspec.Struct):
     angle_deg: float
     jpeg: bytes
     features: Features | None = None
+    dense: DenseFeatures | None = None  # asked for by ``ReferenceQuery.dense``
 
 
 class ReferenceReply(msgspec.Struct, tag="refreply"):

@@ -30,6 +30,7 @@ import logging
 import os
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -42,7 +43,7 @@ from detector.factory import build_pipeline
 from fleet import bus, images
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import FleetConfig
-from fleet.features import Features
+from fleet.features import DenseFeatures, Features
 from fleet.geometry import Pose, StampedPose, interpolate
 
 log = logging.getLogger(__name__)
@@ -54,6 +55,9 @@ default_conf: dict[str, Any] = {
     "max_pose_gap_s": 1.0,  # no keyframe where the bracketing poses are further apart than this
     "cache": True,  # cache features / calibration next to the run files
     "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
+    # reference dense maps kept in memory for the detectors (~0.6 MB each at 640×480 in bfloat16): computed
+    # with the features (the same network pass), sent with a keyframe when a query asks (ReferenceQuery.dense)
+    "dense_keep": 256,
 }
 
 
@@ -155,6 +159,7 @@ class _BackendState:
         self.fingerprint = fingerprint
         self.lock = threading.Lock()
         self.features: dict[str, Any] = {}  # keyframe id -> Features
+        self.dense: OrderedDict[str, Any] = OrderedDict()  # keyframe id -> DenseFeatures (the last dense_keep)
         self.calibration: dict[str, Any] = {}  # camera -> Calibration
         self.loaded_runs: set[str] = set()
         self.dirty_runs: set[str] = set()
@@ -220,6 +225,15 @@ class ReferenceStore:
                 log.info("%s: %d cached feature sets", p, len(blobs))
             except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as e:
                 log.warning("%s: unreadable feature cache (%s); re-extracting", p, e)
+        p = self._cache_path(run, st, "dense")
+        if p.is_file() and int(self.serve_conf["dense_keep"]) > 0:
+            try:
+                blobs = msgspec.msgpack.decode(p.read_bytes(), type=dict[str, bytes])
+                for k, v in blobs.items():
+                    self._keep_dense(st, k, DenseFeatures.from_bytes(v))
+                log.info("%s: %d cached dense maps", p, len(blobs))
+            except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as e:
+                log.warning("%s: unreadable dense-map cache (%s); recomputing on use", p, e)
 
     def save_cache(self, min_interval_s: float = 0.0) -> None:
         """Write the feature caches of runs that gained features (at most every ``min_interval_s``)."""
@@ -242,6 +256,15 @@ class ReferenceStore:
                         tmp.replace(p)
                     except OSError as e:
                         log.warning("cannot write feature cache %s: %s", p, e)
+                    dense = {k: st.dense[k].to_bytes() for k in ids if k in st.dense}
+                    if dense:
+                        p = self._cache_path(run, st, "dense")
+                        tmp = p.with_suffix(".tmp")
+                        try:
+                            tmp.write_bytes(msgspec.msgpack.encode(dense))
+                            tmp.replace(p)
+                        except OSError as e:
+                            log.warning("cannot write dense-map cache %s: %s", p, e)
 
     def features(self, name: str, frames: Iterable[RefFrame]) -> list[Any]:
         """Features of ``frames`` for backend ``name``, extracted on first use and cached."""
@@ -252,14 +275,48 @@ class ReferenceStore:
                 self._load_cache(st, f.run)
                 feats = st.features.get(f.keyframe_id)
                 if feats is None:
-                    try:
-                        img = images.decode(f.jpeg, "jpeg")
-                    except images.ImageError as e:
-                        raise StoreError(f"keyframe {f.keyframe_id}: {e}") from e
-                    feats = st.features[f.keyframe_id] = st.pipeline.extract(img)
-                    if f.run:
-                        st.dirty_runs.add(f.run)
+                    feats = self._extract(st, f)
             out.append(feats)
+        return out
+
+    def _extract(self, st: _BackendState, f: RefFrame) -> Any:
+        """Features of one keyframe (and, where the pipeline has one, its dense map from the same pass)."""
+        try:
+            img = images.decode(f.jpeg, "jpeg")
+        except images.ImageError as e:
+            raise StoreError(f"keyframe {f.keyframe_id}: {e}") from e
+        both = getattr(st.pipeline, "extract_with_dense", None)
+        feats, dense = both(img) if both is not None else (st.pipeline.extract(img), None)
+        st.features[f.keyframe_id] = feats
+        if dense is not None:
+            self._keep_dense(st, f.keyframe_id, dense)
+        if f.run:
+            st.dirty_runs.add(f.run)
+        return feats
+
+    def _keep_dense(self, st: _BackendState, kid: str, dense: Any) -> None:
+        st.dense[kid] = dense
+        st.dense.move_to_end(kid)
+        while len(st.dense) > max(0, int(self.serve_conf["dense_keep"])):
+            st.dense.popitem(last=False)
+
+    def dense_maps(self, name: str, frames: Iterable[RefFrame]) -> list[Any]:
+        """Dense maps of ``frames`` for backend ``name`` (None where its pipeline has none); a map no longer
+        (or never) in memory is computed again with the features (the same result as the cached ones)."""
+        st = self.backend(name)
+        if not getattr(st.pipeline, "wants_dense", False):
+            return [None for _ in frames]
+        out = []
+        for f in frames:
+            with st.lock:
+                self._load_cache(st, f.run)
+                d = st.dense.get(f.keyframe_id)
+                if d is None:
+                    self._extract(st, f)
+                    d = st.dense.get(f.keyframe_id)
+                else:
+                    st.dense.move_to_end(f.keyframe_id)
+            out.append(d)
         return out
 
     def calibration(self, camera: str, name: str) -> Any | None:
@@ -389,8 +446,12 @@ class ReferenceStore:
             delta = None if cal is None else float(cal.delta)
             eps = None if cal is None or cal.eps is None else float(cal.eps)
             self.save_cache(min_interval_s=30.0)  # lazily extracted features: persisted now and then, and at exit
-        kfs = [Keyframe(f.keyframe_id, f.camera, f.stamp, f.camera_pose, c.distance, c.angle_deg, f.jpeg, ft)
-               for f, c, ft in zip(chosen, cands, feats, strict=True)]
+        dense: list[Any] = [None] * len(chosen)
+        n_dense = min(max(0, int(getattr(q, "dense", 0))), len(chosen))
+        if q.backend and n_dense:
+            dense[:n_dense] = self.dense_maps(q.backend, chosen[:n_dense])
+        kfs = [Keyframe(f.keyframe_id, f.camera, f.stamp, f.camera_pose, c.distance, c.angle_deg, f.jpeg, ft, dm)
+               for f, c, ft, dm in zip(chosen, cands, feats, dense, strict=True)]
         return ReferenceReply(kfs, delta=delta, eps=eps)
 
     def calibrations(self, name: str, camera: str | None = None) -> dict[str, Any]:
