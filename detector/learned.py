@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import re
+import threading
 from abc import abstractmethod
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -383,7 +384,9 @@ class XFeatLighterGlue(_LightGlueBackend):
         hh, ww = tensor.shape[-2:]
         size = (max(32, (int(ww) // 32) * 32), max(32, (int(hh) // 32) * 32))
         kept: list[torch.Tensor] = []
-        handle = self._extractor.net.register_forward_hook(lambda _m, _i, out: kept.append(out[0]))
+        me = threading.get_ident()  # threads may extract at once (the store's first start): keep only ours
+        handle = self._extractor.net.register_forward_hook(
+            lambda _m, _i, out: kept.append(out[0]) if threading.get_ident() == me else None)
         try:
             with torch.inference_mode(), self._autocast():
                 kpts, scores, desc = self._detect(tensor.to(self.device))

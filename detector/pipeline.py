@@ -37,6 +37,7 @@ matches or inliers, a too small overlap, unreadable or empty images → ``cannot
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -341,6 +342,7 @@ class Pipeline:
 
         self.segmenter = None
         self._dense_cache: OrderedDict[bytes, Any] = OrderedDict()  # image digest → dense map (``_dense``)
+        self._dense_lock = threading.Lock()  # the store extracts in several threads at its first start
         if self.conf["segmenter"] is not None:
             from detector.segment import get_segmenter
 
@@ -597,9 +599,10 @@ class Pipeline:
         ``fleetwatch eval`` compare one query with a second reference (confirmation), and consecutive frames
         with the same reference, so a map is computed once per image, not once per comparison."""
         key = _digest(image)
-        if key in self._dense_cache:
-            self._dense_cache.move_to_end(key)
-            return self._dense_cache[key]
+        with self._dense_lock:
+            if key in self._dense_cache:
+                self._dense_cache.move_to_end(key)
+                return self._dense_cache[key]
         dense = self.backend.dense(image)
         self.remember_dense(image, dense, key)
         return dense
@@ -607,10 +610,11 @@ class Pipeline:
     def remember_dense(self, image: np.ndarray, dense: Any, key: bytes | None = None) -> None:
         """Keep ``dense`` as the dense map of ``image`` (the last few images), for ``_dense``."""
         key = key or _digest(image)
-        self._dense_cache[key] = dense
-        self._dense_cache.move_to_end(key)
-        while len(self._dense_cache) > 4:
-            self._dense_cache.popitem(last=False)
+        with self._dense_lock:
+            self._dense_cache[key] = dense
+            self._dense_cache.move_to_end(key)
+            while len(self._dense_cache) > 4:
+                self._dense_cache.popitem(last=False)
 
     def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, static: Matches,
                           ov: Any, fields: dict[str, Any], timings: dict[str, float], trace: Trace) -> Report:

@@ -24,8 +24,9 @@ X86_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 # aarch64 "Features" entry of cores with the BF16 extension (Armv8.6 BFDOT / BFMMLA)
 ARM_BF16_FLAGS = frozenset({"bf16"})
 
-CUDA_INSTALL = ("pip install --force-reinstall torch==2.13.0 --index-url https://download.pytorch.org/whl/cu126 "
-                "(see README, \"GPU\")")
+# PyPI's Linux x86-64 torch wheel is the CUDA build (the default install takes the CPU-only one)
+CUDA_INSTALL = (".venv/bin/pip install --force-reinstall torch==2.13.0 --index-url https://pypi.org/simple "
+                "(README, \"GPU\")")
 
 
 def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:

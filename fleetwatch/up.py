@@ -146,8 +146,8 @@ class Startup:
         new = step != self._step
         if new:
             self._step, self._t_step = step, now
-        finished = total > 0 and done >= total
-        if new or finished or now - self._t_line >= self.every_s:
+        finished = total > 0 and done >= total and (step, done, total) != self._last  # an end prints once
+        if new or finished or (now - self._t_line >= self.every_s and not (total > 0 and done >= total)):
             self._t_line = now
             el = now - self._t_step
             if total > 0:

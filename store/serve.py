@@ -23,6 +23,7 @@ What the store does, and why:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -31,8 +32,8 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,7 +59,31 @@ default_conf: dict[str, Any] = {
     # reference dense maps kept in memory for the detectors (~0.6 MB each at 640×480 in bfloat16): computed
     # with the features (the same network pass), sent with a keyframe when a query asks (ReferenceQuery.dense)
     "dense_keep": 256,
+    "prepare_threads": 0,  # keyframes extracted at once at the first start (one torch thread each); 0 = one per core
 }
+
+
+def _usable_cores() -> int:
+    from detector.pool import usable_cores
+
+    return usable_cores()
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` (0 = unchanged) for the block, when torch is loaded at all."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    if not n or torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class StoreError(RuntimeError):
@@ -281,12 +306,18 @@ class ReferenceStore:
 
     def _extract(self, st: _BackendState, f: RefFrame) -> Any:
         """Features of one keyframe (and, where the pipeline has one, its dense map from the same pass)."""
+        return self._put(st, f, *self._compute(st, f))
+
+    @staticmethod
+    def _compute(st: _BackendState, f: RefFrame) -> tuple[Any, Any]:
         try:
             img = images.decode(f.jpeg, "jpeg")
         except images.ImageError as e:
             raise StoreError(f"keyframe {f.keyframe_id}: {e}") from e
         both = getattr(st.pipeline, "extract_with_dense", None)
-        feats, dense = both(img) if both is not None else (st.pipeline.extract(img), None)
+        return both(img) if both is not None else (st.pipeline.extract(img), None)
+
+    def _put(self, st: _BackendState, f: RefFrame, feats: Any, dense: Any) -> Any:
         st.features[f.keyframe_id] = feats
         if dense is not None:
             self._keep_dense(st, f.keyframe_id, dense)
@@ -395,22 +426,36 @@ class ReferenceStore:
                 except Exception:  # noqa: BLE001 - a broken progress sink must not stop the store
                     log.debug("progress sink failed", exc_info=True)
 
-        for frames in self.by_camera.values():
-            for f in frames:
-                if stop_event is not None and stop_event.is_set():
-                    self.save_cache()
-                    return False
-                self.features(name, [f])
-                done += 1
-                tell(f"reference features ({name})", done, total)
-                self.save_cache(min_interval_s=30.0)  # an interrupted first start keeps what it extracted
-                if time.perf_counter() - last_log > 3.0:
-                    last_log = time.perf_counter()
-                    log.info("reference features (%s): %d/%d keyframes, %.0f s", name, done, total,
-                             last_log - t0)
-            self.save_cache()
-            if stop_event is not None and stop_event.is_set():
-                return False
+        st = self.backend(name)
+        frames = [f for v in self.by_camera.values() for f in v]
+        with st.lock:
+            for run in sorted({f.run for f in frames}):
+                self._load_cache(st, run)  # cached features first: a file read
+            missing = [f for f in frames if f.keyframe_id not in st.features]
+        done = total - len(missing)
+        step = f"reference features ({name})"
+        tell(step, done, total)
+        n_par = int(self.serve_conf["prepare_threads"]) or _usable_cores()
+        with _torch_threads(1 if n_par > 1 else 0), ThreadPoolExecutor(max(1, n_par), "store-prepare") as ex:
+            # one keyframe per core at a time, one torch thread each (2.4-3.1× faster than one keyframe at a
+            # time with two torch threads, measured on the 2-core machine under load: BENCHMARKS.md)
+            pending = {ex.submit(self._compute, st, f): f for f in missing}
+            try:
+                for fut in as_completed(pending):
+                    with st.lock:
+                        self._put(st, pending[fut], *fut.result())
+                    done += 1
+                    tell(step, done, total)
+                    if stop_event is not None and stop_event.is_set():
+                        return False
+                    self.save_cache(min_interval_s=30.0)  # an interrupted first start keeps what it extracted
+                    if time.perf_counter() - last_log > 3.0:
+                        last_log = time.perf_counter()
+                        log.info("%s: %d/%d keyframes, %.0f s", step, done, total, last_log - t0)
+            finally:
+                for fut in pending:
+                    fut.cancel()
+                self.save_cache()
         for i, cam in enumerate(self.by_camera):
             tell(f"self-calibrating Δ and eps ({name})", i, len(self.by_camera))
             self.calibration(cam, name)

@@ -77,7 +77,7 @@ def test_store_prepare_reports_progress_for_features_and_calibration(tmp_path):
     seen: list[tuple[str, int, int]] = []
     assert store.prepare("orb", progress=lambda step, d, n: seen.append((step, d, n)))
     feats = [x for x in seen if x[0].startswith("reference features")]
-    assert [d for _, d, _ in feats] == list(range(1, len(store) + 1)) and feats[-1][2] == len(store)
+    assert [d for _, d, _ in feats] == list(range(0, len(store) + 1)) and feats[-1][2] == len(store)
     assert seen[-1][0].startswith("self-calibrating") and seen[-1][1] == seen[-1][2] == 1
 
 
@@ -107,3 +107,13 @@ def test_the_page_has_the_preparing_banner():
     root = Path(__file__).resolve().parents[1] / "monitor" / "static"
     assert 'data-testid="preparing"' in (root / "index.html").read_text()
     assert "preparing: ${f.step}" in (root / "app.js").read_text()
+
+
+def test_a_finished_step_prints_once_however_often_it_is_polled():
+    from fleetwatch.up import Startup
+
+    out = io.StringIO()
+    st = Startup(out, None, every_s=0.0)
+    for _ in range(5):
+        st.step("store: reference features (orb)", 10, 10)
+    assert len(out.getvalue().splitlines()) == 1
