@@ -1,0 +1,128 @@
+"""CPU per frame as the detector service spends it, the slow path against the fast one (a benchmark, not a test).
+
+    python benchmarks/bench_frame_cost.py [--frames 40] [--rounds 2]
+
+The frames are the simulated query pass that ``bench_fleet.py`` replays (sim site ``demo``, 640×480,
+rendered once under ``runs/bench/``); the store runs in this process over the clean pass (features and
+dense maps prepared, i.e. "reference features cached"), answers each frame's reference query by its camera
+pose, and each frame is processed as ``detector.compare.FrameComparison`` does it: the query's features,
+the comparison with the best reference, and the multi-reference confirmation against the next one when the
+first comparison found regions. One torch / OpenCV thread; CPU time of this thread (``time.thread_time``).
+
+- **slow path** (before issue 10): the query's features from ``backend.extract``, and every comparison runs
+  XFeat again for the dense maps it needs (the query's once, each reference's);
+- **fast path** (now): the query's features and dense map from one network pass (``Pipeline.extract``),
+  each reference's dense map from the store (computed once per keyframe, ``ReferenceQuery.dense``).
+
+The two paths alternate frame by frame (machine load hits both alike), and their reports are compared:
+they must be identical (the speed-up changes no output). One OpenCV SIFT extraction of the same frame is
+timed beside them, because hosts of this machine kind differ by 2.5× (issue 10): the 120 ms target is
+about 1.7× one SIFT extraction on the host that set it. Prints a markdown table and the ✓/✗ line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+TARGET_MS = 120.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40, help="query frames, spread over the pass")
+    ap.add_argument("--rounds", type=int, default=2, help="passes over the frames; each frame's lowest CPU is kept")
+    ap.add_argument("--backend", default="xfeat-lighterglue")
+    args = ap.parse_args(argv)
+
+    import cv2
+    import msgspec
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    import bench_fleet as bf
+
+    from detector.compare import confirm
+    from detector.features import get_backend
+    from detector.pipeline import Pipeline
+    from fleet import images, messages
+    from fleet.geometry import interpolate
+    from store.serve import ReferenceStore, load_run
+
+    conf = bf.fleet_conf("tcp/127.0.0.1:1", 1, args.backend)
+    clean, query = bf.sim_runs(conf, None)
+    frames, poses = bf.load_query(query)
+    store = ReferenceStore(load_run(clean, conf), conf)
+    store.prepare(args.backend)
+    st = store.backend(args.backend)
+    be = st.pipeline.backend
+    cam = conf.robots[0].cameras[0]
+    sift = get_backend("sift", {"threads": 1})
+    slow, fast = Pipeline(conf.detector.preset, backend=be), Pipeline(conf.detector.preset, backend=be)
+    jobs = []
+    for f in frames[:: max(1, len(frames) // args.frames)][: args.frames]:
+        base = interpolate(poses, f.stamp, max_gap=1.0)
+        if base is None:
+            continue
+        q = messages.ReferenceQuery("r1", cam.name, base.compose(cam.extrinsics), top_k=conf.store.top_k,
+                                    backend=args.backend, dense=2)
+        reply = messages.decode(messages.encode(store.answer(q)), messages.ReferenceReply)  # as on the bus
+        if reply.candidates:
+            jobs.append((images.frame_image(f), reply))
+
+    def run(pipe: Pipeline, img: np.ndarray, reply: messages.ReferenceReply, fast_path: bool):
+        c0 = time.thread_time()
+        qf = pipe.extract(img) if fast_path else be.extract(img)
+
+        def compare(kf: messages.Keyframe):
+            ref = images.decode(kf.jpeg, "jpeg")
+            return pipe.compare(ref, img, kf.features, qf, reply.delta, eps=reply.eps,
+                                ref_dense=kf.dense if fast_path else None)
+
+        rep = compare(reply.candidates[0])
+        if rep.status == "ok" and rep.regions and len(reply.candidates) >= 2:
+            rep, _ = confirm(rep, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]), 0.1)
+        return (time.thread_time() - c0) * 1e3, msgspec.structs.replace(rep, timings_ms={})
+
+    cpu = {"slow": [np.inf] * len(jobs), "fast": [np.inf] * len(jobs), "sift": [np.inf] * len(jobs)}
+    same = 0
+    for _ in range(max(1, args.rounds)):
+        for i, (img, reply) in enumerate(jobs):
+            slow._dense_cache.clear()  # the slow path had no maps of this frame's images yet
+            t_slow, r_slow = run(slow, img, reply, False)
+            fast._dense_cache.clear()
+            t_fast, r_fast = run(fast, img, reply, True)
+            c0 = time.thread_time()
+            sift.extract(img)
+            t_sift = (time.thread_time() - c0) * 1e3
+            for k, v in (("slow", t_slow), ("fast", t_fast), ("sift", t_sift)):
+                cpu[k][i] = min(cpu[k][i], v)
+            same += r_slow == r_fast
+    n = len(jobs) * max(1, args.rounds)
+    med = {k: float(np.median(v)) for k, v in cpu.items()}
+    mean = {k: float(np.mean(v)) for k, v in cpu.items()}
+    print(f"`python benchmarks/bench_frame_cost.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "
+          f"{len(jobs)} frames × {args.rounds} rounds, backend {be.name} {be.settings()}, one thread, "
+          f"load average {os.getloadavg()[0]:.2f}; reports identical in {same} of {n} frame runs\n")
+    print("| path | CPU ms / frame, median | mean | ÷ one SIFT extraction (median) |\n|---|---|---|---|")
+    labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"), ("sift", "one OpenCV SIFT extraction"))
+    for k, label in labels:
+        print(f"| {label} | {med[k]:.0f} | {mean[k]:.0f} | {med[k] / med['sift']:.2f} |")
+    ok = med["fast"] <= TARGET_MS
+    print(f"\n{'✓' if ok else '✗'} CPU per frame ≤ {TARGET_MS:.0f} ms (fast path, median): {med['fast']:.0f} ms "
+          f"({med['fast'] / med['sift']:.2f}× one SIFT extraction; the target was set at ~1.7×); fast ÷ slow "
+          f"{med['fast'] / med['slow']:.2f}")
+    return 0 if same == n else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
