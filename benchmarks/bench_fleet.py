@@ -9,9 +9,16 @@ rendered once and cached under ``runs/bench/``, replayed with wall-clock stamps,
 1. **Latency**: one robot at 1 Hz. ``latency_ms`` (frame put → report put, the publisher's clock) against
    ``pipeline_ms`` (the detector's own time in extract + compare, measured in the service): the rest is
    bus + codecs + pose sync + the store query. Target: ≤ 2 % of the per-frame cost.
-2. **Robots sustained** by one detector at 1 Hz per robot: N robots for ``--seconds`` each; sustained
-   while ≥ 95 % of frames get a report and p95 latency < 1 s.
-3. **Scale-out**: the same saturating load served by one and by two detectors (rendezvous-shared).
+2. **Robots sustained** by one detector at ``--hz`` per robot: N robots for ``--seconds`` each; sustained
+   while ≥ 95 % of frames get a report and p95 latency ≤ 1 s. ``--workers`` sets the detector's comparison
+   workers (default ``auto``: one process per core); ``--baseline`` runs each load with ``workers = 1`` (the
+   single-process path) just before, for the ratio.
+3. **Scale-out** (a ramp of several counts, or ``--scaleout``): the same saturating load served by one and by
+   two detectors (rendezvous-shared), one worker each.
+
+``python benchmarks/bench_fleet.py --robots 8 --hz 1`` is the acceptance run of issue 10: it ends with one
+✓/✗ line per target (8 robots at 1 Hz: ≥ 95 % reported and p95 ≤ 1 s; CPU per frame ≤ 120 ms and latency
+≤ 250 ms at one robot).
 4. **Store lookup** at 100 k keyframes (a 10 km patrol, one every 0.1 m): ``KeyframeIndex.query`` and
    ``ReferenceStore.answer`` (no features), in-process, median of 2000 queries near the path.
 
@@ -322,7 +329,7 @@ def main() -> int:
                              f"{lat['store_wait_p50']:.1f} ms", ""))
                 sustained = 0
                 ramp = []
-                last = None
+                by_n: dict[int, dict] = {}
                 for n in counts:
                     if args.baseline:  # the single-process path under the same load, just before
                         b = run_load(conf, frames, poses, n, 1, args.hz, args.seconds, workers=1)
@@ -331,7 +338,7 @@ def main() -> int:
                                      "reported / p95 latency / CPU per frame p50",
                                      f"{b['share_reported'] * 100:.0f} % / {b['lat_p95']:.0f} ms / "
                                      f"{b['cpu_p50']:.0f} ms", ""))
-                    r = last = run_load(conf, frames, poses, n, 1, args.hz, args.seconds, workers=workers)
+                    r = by_n[n] = run_load(conf, frames, poses, n, 1, args.hz, args.seconds, workers=workers)
                     ramp.append(f"{n}: {r['share_reported'] * 100:.0f} %, p95 {r['lat_p95']:.0f} ms")
                     print(f"{n} robots: {r}", file=sys.stderr)
                     if r["share_reported"] >= 0.95 and r["lat_p95"] <= 1000:
@@ -340,17 +347,21 @@ def main() -> int:
                         break
                 rows.append((f"robots sustained by one detector at {args.hz:g} Hz each (≥ 95 % reported, "
                              f"p95 ≤ 1 s), workers = {args.workers}", f"{sustained}  ({'; '.join(ramp)})", "≥ 8"))
-                if last is not None:
-                    rows.append((f"… at {counts[-1] if sustained == counts[-1] else ramp[-1].split(':')[0]} robots: "
-                                 "CPU per frame p50 / mean, share of frames confirmed against a 2nd reference",
-                                 f"{last['cpu_p50']:.0f} / {last['cpu_mean']:.0f} ms, "
-                                 f"{last['share_confirmed'] * 100:.0f} %", ""))
+                target_n = counts[-1]
+                if target_n not in by_n:  # the ramp stopped early: the acceptance load is measured all the same
+                    by_n[target_n] = run_load(conf, frames, poses, target_n, 1, args.hz, args.seconds, workers=workers)
+                    print(f"{target_n} robots: {by_n[target_n]}", file=sys.stderr)
+                last = by_n[target_n]
+                rows.append((f"{target_n} robots at {args.hz:g} Hz, workers = {args.workers}: reported / p50 / p95 "
+                             "latency / CPU per frame p50 and mean / share of frames confirmed against a 2nd reference",
+                             f"{last['share_reported'] * 100:.0f} % ({last['reported_fps']:.2f} reports/s) / "
+                             f"{last['lat_p50']:.0f} / {last['lat_p95']:.0f} ms / {last['cpu_p50']:.0f} and "
+                             f"{last['cpu_mean']:.0f} ms / {last['share_confirmed'] * 100:.0f} %", ""))
                 accept = [
-                    (f"{counts[-1]} robots at {args.hz:g} Hz: ≥ 95 % of frames reported",
-                     last is not None and last["share_reported"] >= 0.95,
-                     f"{last['share_reported'] * 100:.1f} %" if last else "–"),
-                    (f"{counts[-1]} robots at {args.hz:g} Hz: p95 latency ≤ 1 s",
-                     last is not None and last["lat_p95"] <= 1000, f"{last['lat_p95']:.0f} ms" if last else "–"),
+                    (f"{target_n} robots at {args.hz:g} Hz: ≥ 95 % of frames reported", last["share_reported"] >= 0.95,
+                     f"{last['share_reported'] * 100:.1f} %"),
+                    (f"{target_n} robots at {args.hz:g} Hz: p95 latency ≤ 1 s", last["lat_p95"] <= 1000,
+                     f"{last['lat_p95']:.0f} ms"),
                     ("CPU per frame ≤ 120 ms (1 robot, reference features cached, p50)", lat["cpu_p50"] <= 120,
                      f"{lat['cpu_p50']:.0f} ms"),
                     ("latency frame → report at 1 robot ≤ 250 ms (p50)", lat["lat_p50"] <= 250,

@@ -1,0 +1,119 @@
+"""The speed levers of issue 10 that change or may change outputs, timed in one run (a benchmark, not a test).
+
+    python benchmarks/bench_levers.py [--pairs 8] [--rounds 2]
+
+On reference/query pairs of the simulated pass ``bench_fleet.py`` replays (sim site ``demo``, 640×480; each
+query frame with its nearest clean-run keyframe by camera position), one torch thread, CPU time of this
+thread (``time.thread_time``), variants interleaved pair by pair:
+
+1. XFeat extraction and LighterGlue matching per backend setting: the default; bf16 off (fp32); LighterGlue's
+   early exit (``depth_confidence`` 0.95); no point pruning (``width_confidence`` -1); 512 keypoints; XFeat's
+   mutual nearest neighbour (``matcher = "mnn"``). "matches" = median matches above Δ = 0.7.
+2. Extracting many keyframes (the store's first start): one at a time with two torch threads against two at
+   a time (Python threads) with one torch thread each — wall time, 16 frames.
+
+Whether a lever may become a default is decided on quality, side by side (``real_benchmark.py --conf``,
+``sim_benchmark.py --conf``; BENCHMARKS.md), not here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+VARIANTS: dict[str, dict] = {
+    "default (bf16 auto, LighterGlue, pruning 0.95)": {},
+    "bf16 off (fp32)": {"bf16": False},
+    "early exit (depth_confidence 0.95)": {"depth_confidence": 0.95},
+    "no pruning (width_confidence -1)": {"width_confidence": -1},
+    "512 keypoints": {"max_keypoints": 512},
+    "mutual nearest neighbour (matcher mnn)": {"matcher": "mnn"},
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=2)
+    args = ap.parse_args(argv)
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    import bench_fleet as bf
+
+    from detector.features import get_backend
+    from fleet import images
+    from fleet.geometry import interpolate
+    from store.serve import load_run
+
+    conf = bf.fleet_conf("tcp/127.0.0.1:1", 1, "xfeat-lighterglue")
+    clean, query = bf.sim_runs(conf, None)
+    frames, poses = bf.load_query(query)
+    refs = load_run(clean, conf)
+    ref_pos = np.array([r.camera_pose.position for r in refs])
+    cam = conf.robots[0].cameras[0]
+    pairs = []
+    for f in frames[:: max(1, len(frames) // args.pairs)][: args.pairs]:
+        base = interpolate(poses, f.stamp, max_gap=1.0)
+        if base is None:
+            continue
+        p = np.array(base.compose(cam.extrinsics).position)
+        k = int(np.argmin(np.linalg.norm(ref_pos - p, axis=1)))
+        pairs.append((images.decode(refs[k].jpeg, "jpeg"), images.frame_image(f)))
+    backends = {name: get_backend("xfeat-lighterglue", {**vc, "threads": 1}) for name, vc in VARIANTS.items()}
+    feats = {name: [(be.extract(r), be.extract(q)) for r, q in pairs] for name, be in backends.items()}
+    ext: dict[str, list[float]] = {n: [] for n in VARIANTS}
+    mat: dict[str, list[float]] = {n: [] for n in VARIANTS}
+    nm: dict[str, list[int]] = {n: [] for n in VARIANTS}
+    for _ in range(max(1, args.rounds)):
+        for i, (_r, q) in enumerate(pairs):
+            for name, be in backends.items():
+                c = time.thread_time()
+                be.extract(q)
+                ext[name].append((time.thread_time() - c) * 1e3)
+                rf, qf = feats[name][i]
+                c = time.thread_time()
+                m = be.match(rf, qf)
+                mat[name].append((time.thread_time() - c) * 1e3)
+                nm[name].append(len(m.above(0.7)))
+    be = backends[next(iter(VARIANTS))]
+    print(f"`python benchmarks/bench_levers.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "
+          f"{len(pairs)} sim pairs 640×480 × {args.rounds} rounds, one thread, bf16 auto → {be.bf16} on this CPU, "
+          f"load average {os.getloadavg()[0]:.2f}\n")
+    print("| variant | extract CPU ms (median) | match CPU ms (median) | matches above Δ 0.7 |\n|---|---|---|---|")
+    for name in VARIANTS:
+        print(f"| {name} | {np.median(ext[name]):.1f} | {np.median(mat[name]):.1f} | {np.median(nm[name]):.0f} |")
+
+    imgs = [q for _, q in pairs] * max(1, 16 // max(1, len(pairs)))
+    walls: dict[str, list[float]] = {"serial": [], "parallel": []}
+    for _ in range(max(1, args.rounds)):
+        torch.set_num_threads(2)
+        t = time.perf_counter()
+        for img in imgs:
+            be.extract(img)
+        walls["serial"].append(time.perf_counter() - t)
+        torch.set_num_threads(1)
+        t = time.perf_counter()
+        with ThreadPoolExecutor(2) as ex:
+            list(ex.map(be.extract, imgs))
+        walls["parallel"].append(time.perf_counter() - t)
+    s, p = min(walls["serial"]), min(walls["parallel"])
+    print(f"\nextracting {len(imgs)} frames: one at a time with 2 torch threads {s:.2f} s, two at a time with 1 torch "
+          f"thread each {p:.2f} s (× {s / p:.2f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
