@@ -13,6 +13,11 @@ out every ``stats_period_s``. The service is four parts, each doing one thing, w
 This module holds the bus callbacks (decode, check, hand to a part, return: they run on Zenoh's threads),
 the worker threads, and the order of start and stop.
 
+**Both cores.** With the default pipeline and ``[detector] workers = "auto"``, each worker thread hands
+its frames' vision work to a comparison process of its own, one per usable core with one torch thread
+(``detector.pool``): one detector process per host uses every core, and the reports are those of the
+in-process pipeline. ``workers = 1`` keeps the work in this process.
+
 **Overload.** Each camera has a 1-slot mailbox: a new frame replaces an unprocessed one (newest wins),
 the replaced frame is counted in ``drops``; memory is bounded by cameras × (1 + ``backlog_s`` × rate)
 frames plus a ``pose_buffer_max`` pose deque per robot.
