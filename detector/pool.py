@@ -25,7 +25,10 @@ import os
 import pickle
 import threading
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from detector.features import Backend, FeatureError, Features, Matches
 from fleet.conf import ConfigError
@@ -38,7 +41,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 _SPAWN = mp.get_context("spawn")  # a Zenoh session must never be forked (NOTES.md); workers open none anyway
-_OPS = frozenset({"extract", "compare"})
+_OPS = frozenset({"extract", "compare", "compare_traced"})
 
 
 class WorkerError(RuntimeError):
@@ -60,6 +63,15 @@ def resolve_workers(setting: Any) -> int:
     if isinstance(setting, bool) or not isinstance(setting, int) or setting < 1:
         raise ConfigError(f"detector workers = {setting!r}: expected \"auto\" or an integer ≥ 1")
     return setting
+
+
+@dataclass
+class LightTrace:
+    """What a comparison's ``Trace`` tells the service (confirmation): the query keypoints and which of them
+    were statically matched; the trace's image-sized maps stay in the worker."""
+
+    query_kp: np.ndarray
+    query_matched: np.ndarray
 
 
 class RemoteBackend(Backend):
@@ -110,6 +122,8 @@ def _serve(conn: Any, conf: FleetConfig, threads: int) -> None:
             if op not in _OPS:
                 raise ValueError(f"unknown worker operation {op!r}")
             kind, value = "ok", getattr(pipe, op)(*args)
+            if op == "compare_traced":  # the trace's keypoint status travels, not its full-size images
+                value = (value[0], LightTrace(value[1].query_kp, value[1].query_matched))
         except Exception as e:  # noqa: BLE001 - one bad frame must never stop the worker
             kind, value = "err", e
             try:
@@ -218,6 +232,12 @@ class WorkerPipeline:
                 query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
                 ref_dense: DenseFeatures | None = None) -> Report:
         return self._call("compare", ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense)
+
+    def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
+                       query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
+                       ref_dense: DenseFeatures | None = None) -> tuple[Report, LightTrace]:
+        """``Pipeline.compare_traced`` in the worker; the trace comes back as a ``LightTrace``."""
+        return self._call("compare_traced", ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense)
 
     def cpu_ms(self) -> float:
         """CPU ms the worker process has spent in calls so far (differences give one frame's cost)."""

@@ -101,3 +101,16 @@ def test_fleet_toml_workers_and_device_are_checked():
             config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"], detector=bad), "t", ".")
     c = config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"]), "t", ".")
     assert c.detector.workers == "auto" and c.detector.device == "auto"
+
+
+def test_worker_compare_traced_returns_the_keypoint_status(orb_conf, worker):
+    from detector.factory import build_pipeline
+
+    local = build_pipeline(orb_conf, threads=1)
+    p = make_pair("added", size=(320, 240), seed=6)
+    rf, qf = local.extract(p.ref), local.extract(p.query)
+    rep, trace = worker.compare_traced(p.ref, p.query, rf, qf, 0.2)
+    rep_l, trace_l = local.compare_traced(p.ref, p.query, rf, qf, 0.2)
+    assert _same(rep, rep_l)
+    assert np.array_equal(trace.query_kp, trace_l.query_kp)
+    assert np.array_equal(trace.query_matched, trace_l.query_matched)
