@@ -161,6 +161,10 @@ class Startup:
             self._publish("preparing", step, done, total)
         self._last = (step, done, total)
 
+    def tick(self) -> None:
+        """The every-few-seconds line of the step in progress (called while waiting for a child)."""
+        self.step(*self._last)
+
     def running(self) -> None:
         self._publish("running", "", 0, 0)
 
@@ -242,7 +246,7 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
                         except queue_mod.Empty:
                             break
                         startup.step(f"store: {step}", done, total)
-                    startup.step(startup._last[0], startup._last[1], startup._last[2])  # the every-few-seconds line
+                    startup.tick()
 
                 reason = _wait_ready(ready, children, stop_event, startup_timeout, "store", poll=drain)
                 if reason == "ready":
@@ -260,7 +264,7 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
                                                 ready_event=ready, service_conf=sconf))
                     startup.step(f"detector {did}: loading models and comparison workers")
                     reason = _wait_ready(ready, children, stop_event, startup_timeout, f"detector {did}",
-                                         poll=lambda s=startup: s.step(s._last[0]))
+                                         poll=startup.tick)
                     if reason != "ready":
                         break
                     print(f"detector {did}: up", file=out, flush=True)
