@@ -1,0 +1,91 @@
+"""XFeat's backbone in ONNX Runtime against torch eager, fp32 and bf16 (a benchmark, not a test).
+
+    pip install onnxruntime onnx      # measurement only: not a dependency of fleetwatch
+    python benchmarks/bench_onnx.py [--rounds 3]
+
+The backbone (``kornia.feature.XFeat.net``, the registry weights) is exported once with torch's TorchScript
+ONNX exporter (opset 17, fixed 640×480 input) and run by ONNX Runtime's CPU execution provider with one
+intra-op thread, beside torch eager in fp32 and under bfloat16 autocast, one thread, on four generated
+640×480 frames; CPU time of the call (median per round). The largest difference of the dense descriptor
+output against torch fp32 is printed: an ONNX Runtime path would change outputs against the default
+(bf16 on CPUs that have it), so it could become a default only after the quality benchmarks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args(argv)
+    import cv2
+    import numpy as np
+    import torch
+
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        print("onnxruntime is not installed (pip install onnxruntime onnx)", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    from detector.features import get_backend
+    from detector.synth import make_pair
+
+    be = get_backend("xfeat-lighterglue", {"threads": 1, "device": "cpu"})
+    net = be._extractor.net.eval()
+    scenes = ("astronaut", "coffee", "chelsea", "procedural")
+    tensors = [be._prepare(make_pair("added", scene=s, seed=i, size=(640, 480)).query, rgb=False)[0]
+               for i, s in enumerate(scenes)]
+    with tempfile.TemporaryDirectory() as d:
+        path = str(Path(d) / "xfeat_backbone.onnx")
+        torch.onnx.export(net, (tensors[0],), path, input_names=["x"], output_names=["feats", "kpts", "heat"],
+                          opset_version=17, dynamo=False)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+
+    def torch_ms(bf16: bool) -> float:
+        out = []
+        for t in tensors:
+            c = time.thread_time()
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                net(t)
+            out.append((time.thread_time() - c) * 1e3)
+        return float(np.median(out))
+
+    def ort_ms() -> float:
+        out = []
+        for t in tensors:
+            c = time.process_time()
+            sess.run(None, {"x": t.numpy()})
+            out.append((time.process_time() - c) * 1e3)
+        return float(np.median(out))
+
+    rows = [(torch_ms(False), torch_ms(True), ort_ms()) for _ in range(max(1, args.rounds))]
+    with torch.inference_mode():
+        ref = net(tensors[-1])[0].numpy()
+    diff = float(np.abs(sess.run(None, {"x": tensors[-1].numpy()})[0] - ref).max())
+    import os
+
+    print(f"`python benchmarks/bench_onnx.py --rounds {args.rounds}`: onnxruntime {ort.__version__}, torch "
+          f"{torch.__version__}, one thread, load average {os.getloadavg()[0]:.2f}; CPU ms per 640×480 frame\n")
+    print("| round | torch fp32 | torch bf16 autocast | ONNX Runtime fp32 |\n|---|---|---|---|")
+    for i, (a, b, c) in enumerate(rows, 1):
+        print(f"| {i} | {a:.1f} | {b:.1f} | {c:.1f} |")
+    print(f"\nlargest |ONNX Runtime − torch fp32| of the dense descriptors: {diff:.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
