@@ -64,9 +64,11 @@ default_conf: dict[str, Any] = {
 
 
 def _usable_cores() -> int:
-    from detector.pool import usable_cores
-
-    return usable_cores()
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 @contextlib.contextmanager
