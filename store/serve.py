@@ -29,6 +29,7 @@ import hashlib
 import json
 import logging
 import os
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -60,6 +61,10 @@ default_conf: dict[str, Any] = {
     # with the features (the same network pass), sent with a keyframe when a query asks (ReferenceQuery.dense)
     "dense_keep": 256,
     "prepare_threads": 0,  # keyframes extracted at once at the first start (one torch thread each); 0 = one per core
+    # torch intra-op threads of the store process (0 = torch's default): its parallelism is its threads (queries,
+    # first-start extraction), and two intra-op threads on a shared 2-core host made one XFeat extraction
+    # 700-780 ms instead of ~45 ms CPU (BENCHMARKS.md, issue 10)
+    "torch_threads": 1,
 }
 
 
@@ -74,8 +79,6 @@ def _usable_cores() -> int:
 @contextlib.contextmanager
 def _torch_threads(n: int) -> Iterator[None]:
     """torch's intra-op threads set to ``n`` (0 = unchanged) for the block, when torch is loaded at all."""
-    import sys
-
     torch = sys.modules.get("torch")
     if not n or torch is None:
         yield
@@ -223,6 +226,10 @@ class ReferenceStore:
             st = self._backends.get(name)
             if st is None:
                 pipe = self._factory(name)
+                n = int(self.serve_conf["torch_threads"])
+                torch = sys.modules.get("torch")
+                if n > 0 and torch is not None:  # after the backend's own setting: the store's wins
+                    torch.set_num_threads(n)
                 st = self._backends[name] = _BackendState(
                     pipe, _fingerprint(pipe, self.conf.detector.preset, self.conf.detector.pipeline))
             return st
