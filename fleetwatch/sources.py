@@ -9,6 +9,7 @@ here, at the composition root, so neither package imports the other: the agent p
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from agents import sources as robot_sources
 from fleet.config import CameraConf
@@ -31,7 +32,8 @@ def open_source(spec: str, cameras: dict[str, CameraSpec] | None = None, pose_ra
 def write_sim_run(path: str | Path, site: str, seed: int, robot_id: str, camera_conf: list[CameraConf],
                   kind: str = "reference", *, run_seed: int = 0, sim_path: str = "main", n_frames: int | None = None,
                   duration: float | None = None, pose_rate_hz: float = 20.0, nuisances: str | None = None,
-                  encoding: str = "jpeg", jpeg_quality: int = 90, views: bool = True) -> record.RecordCounts:
+                  encoding: str = "jpeg", jpeg_quality: int = 90, views: bool = True,
+                  progress: Any = None) -> record.RecordCounts:
     """Write one simulated pass of sim site ``site`` (e.g. ``office``) for ``robot_id`` straight to MCAP.
 
     ``seed`` builds the site, ``run_seed`` the pass (noise, changes); ``sim_path`` is the route ("main",
@@ -44,6 +46,8 @@ def write_sim_run(path: str | Path, site: str, seed: int, robot_id: str, camera_
                                   nuisances=nuisances, cameras=cams, pose_rate_hz=pose_rate_hz)
     meta = {"robot_id": robot_id, "kind": kind, "sim_site": site, "seed": str(seed), "run_seed": str(run_seed),
             "path": sim_path}
+    total = sum(len(r) for r in src.runs.values())
+    tell = None if progress is None else (lambda n: progress(n, total))  # (frames written, frames in the pass)
     with src:
         return record.write_run(path, src, robot_id, camera_conf, metadata=meta, encoding=encoding,
-                                jpeg_quality=jpeg_quality, views=views)
+                                jpeg_quality=jpeg_quality, views=views, progress=tell)

@@ -49,8 +49,10 @@ def router_conf(conf: FleetConfig, listen: list[str] | None = None) -> FleetConf
     return msgspec.structs.replace(conf, bus=msgspec.structs.replace(conf.bus, mode="router", listen=listen))
 
 
-def clean_runs(conf: FleetConfig, sim_site: str, seed: int, duration: float | None, out: TextIO) -> list[Path]:
-    """The store's clean runs: ``store.runs`` if listed (they must exist), else the simulated one."""
+def clean_runs(conf: FleetConfig, sim_site: str, seed: int, duration: float | None, out: TextIO,
+               progress: Any = None) -> list[Path]:
+    """The store's clean runs: ``store.runs`` if listed (they must exist), else the simulated one
+    (``progress(done, total)`` per rendered frame)."""
     root = conf.path(conf.store.root)
     if conf.store.runs:
         paths = [root / r for r in conf.store.runs]
@@ -68,7 +70,7 @@ def clean_runs(conf: FleetConfig, sim_site: str, seed: int, duration: float | No
         t0 = time.monotonic()
         tmp = path.with_suffix(".partial.mcap")
         counts = write_sim_run(tmp, sim_site, seed, robot.robot_id, list(robot.cameras), kind="reference",
-                               pose_rate_hz=robot.pose_rate_hz, duration=duration)
+                               pose_rate_hz=robot.pose_rate_hz, duration=duration, progress=progress)
         tmp.replace(path)
         print(f"  {counts.frames} frames, {counts.poses} poses in {time.monotonic() - t0:.0f} s", file=out, flush=True)
     return [path]
@@ -226,7 +228,8 @@ def main(conf: FleetConfig, stop_event: Any = None, *, duration: float | None = 
             runs: list[Path] = []
             if reason == "ready":
                 startup.step("clean run")
-                runs = clean_runs(conf, sim_site, seed, clean_duration, out)
+                runs = clean_runs(conf, sim_site, seed, clean_duration, out,
+                                  progress=lambda d, n: startup.step("clean run: rendering frames", d, n))
             if reason == "ready":
                 from store import serve
 

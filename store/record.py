@@ -186,12 +186,13 @@ def record_anomalies(session: Any, writer: RunWriter, site: str, stop_event: thr
 
 def write_run(path: str | Path, source: Source, robot_id: str, camera_conf: list[CameraConf], *,
               metadata: dict[str, str] | None = None, encoding: str = "jpeg", jpeg_quality: int = 90,
-              views: bool = True) -> RecordCounts:
+              views: bool = True, progress: Any = None) -> RecordCounts:
     """Write one pass of ``source`` as robot ``robot_id`` straight to MCAP (no bus, the source's stamps).
 
     Frames are encoded exactly as the agent would publish them (``fleet.source.make_frame``), so a run
     written here and one recorded from the bus are interchangeable for the store. The cameras'
     ``camera_info`` is stamped at the first event, so Foxglove's timeline starts with the run.
+    ``progress(frames_written)`` is called after every frame (``fleetwatch up``'s first start shows it).
     """
     counts = RecordCounts()
     seqs: dict[str, int] = {}
@@ -209,6 +210,8 @@ def write_run(path: str | Path, source: Source, robot_id: str, camera_conf: list
                 seqs[ev.camera] = seq + 1
                 counts.frames += 1
                 counts.by_camera[ev.camera] = seq + 1
+                if progress is not None:
+                    progress(counts.frames)
             else:
                 w.write_pose(PoseMsg(robot_id, ev.stamp, pose_seq, ev.pose))
                 pose_seq += 1

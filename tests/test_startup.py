@@ -117,3 +117,17 @@ def test_a_finished_step_prints_once_however_often_it_is_polled():
     for _ in range(5):
         st.step("store: reference features (orb)", 10, 10)
     assert len(out.getvalue().splitlines()) == 1
+
+
+def test_rendering_the_clean_run_reports_frames_done_of_total(tmp_path):
+    from conftest import fleet_toml
+
+    from fleet import config
+    from fleetwatch.sources import write_sim_run
+
+    conf = config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"]), "t", str(tmp_path))
+    seen: list[tuple[int, int]] = []
+    counts = write_sim_run(tmp_path / "c.mcap", "demo", 0, "r1", list(conf.robot("r1").cameras), kind="reference",
+                           duration=2.0, progress=lambda d, n: seen.append((d, n)))
+    assert seen and seen[-1] == (counts.frames, counts.frames)
+    assert [d for d, _ in seen] == list(range(1, counts.frames + 1))
