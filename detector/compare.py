@@ -58,12 +58,15 @@ class PipelineLike(Protocol):
     def extract(self, image: np.ndarray) -> Features: ...
 
     def compare(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
-                query_feats: Features | None, delta: float, eps: float | None = None) -> Report: ...
+                query_feats: Features | None, delta: float, eps: float | None = None) -> Report:
+        """A pipeline whose ``wants_dense`` is true also takes ``ref_dense=`` (the store's dense map)."""
+        ...
 
     def compare_traced(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
                        query_feats: Features | None, delta: float, eps: float | None = None
                        ) -> tuple[Report, Any]:
-        """``compare`` and its trace (``query_matched``: the query keypoints statically matched; may be None)."""
+        """``compare`` and its trace (``query_matched``: the query keypoints statically matched; may be None);
+        ``ref_dense=`` as for ``compare``."""
         ...
 
 
@@ -137,6 +140,13 @@ def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[], Second | N
             kept = confirmed(report.regions, second.regions, iou, second.overlap, present)
             return msgspec.structs.replace(report, regions=kept), name
     return report, ""
+
+
+def _cpu_ms(pipeline: Any) -> float:
+    """CPU ms spent so far by ``pipeline``'s work: a worker process's own count (``detector.pool``), else this
+    thread's CPU time (exact for a one-thread backend; the backend's other intra-op threads are not in it)."""
+    f = getattr(pipeline, "cpu_ms", None)
+    return float(f()) if callable(f) else time.thread_time() * 1e3
 
 
 class StoreClient:
@@ -255,16 +265,21 @@ class FrameComparison:
         except images.ImageError as e:
             return fail(f"corrupt image: {e}")
 
+        # the references' dense maps come from the store (computed once per keyframe) when the pipeline uses
+        # them: the best candidate's, and the next one's when confirmation may compare with it
+        n_dense = (2 if self.sc["confirm"] else 1) if getattr(pipeline, "wants_dense", False) else 0
+
         def ask(p: Pose) -> tuple[Iterable[zenoh.Reply] | None, str]:
             return self.store.ask(messages.ReferenceQuery(
                 frame.robot_id, frame.camera, p, top_k=max(1, self.conf.store.top_k),
                 max_distance=self.conf.detector.max_distance, max_angle_deg=self.conf.detector.max_angle_deg,
-                backend=backend))
+                backend=backend, dense=n_dense))
 
         # Overlap the waits with the vision work: when the pose is known already, the store query flies
         # while the query's features are extracted; otherwise extraction (which needs no pose) goes first
         # and the bracketing pose (≤ 1/pose_rate later) has usually arrived by the time it is needed.
         t0 = time.perf_counter()
+        cpu0 = _cpu_ms(pipeline)
         pose, why = self._camera_pose(cam, frame.stamp, wait=False)
         pending, qwhy = ask(pose) if pose is not None else (None, "")
         t1 = time.perf_counter()
@@ -292,7 +307,8 @@ class FrameComparison:
             if ref is None:
                 return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
             rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
-            rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps)
+            kw = {} if kf.dense is None else {"ref_dense": kf.dense}  # the store's dense map saves a pass
+            rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps, **kw)
             return rep, getattr(trace, "query_matched", None)
 
         best = reply.candidates[0]
@@ -307,9 +323,10 @@ class FrameComparison:
         t_confirm = (time.perf_counter() - t2) * 1e3 - t_compare
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync
+        # cpu_ms: CPU time of the vision work (the worker process's, or this thread's in process)
         timings.update(store_wait_ms=t_store, service_extract_ms=t_extract, compare_ms=t_compare,
                        confirm_ms=t_confirm, pipeline_ms=t_extract + t_compare + t_confirm,
-                       service_ms=(time.perf_counter() - t0) * 1e3)
+                       service_ms=(time.perf_counter() - t0) * 1e3, cpu_ms=_cpu_ms(pipeline) - cpu0)
         report = msgspec.structs.replace(report, timings_ms=timings)
         has_regions = report.status == "ok" and bool(report.regions)
         query_jpeg = b""

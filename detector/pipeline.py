@@ -37,6 +37,7 @@ matches or inliers, a too small overlap, unreadable or empty images → ``cannot
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -50,6 +51,7 @@ from detector.features import Backend, FeatureError, Features, Matches, get_back
 from detector.homography import mask_polygon, scaled_box
 from detector.regions import DEFAULT_CONF as REGIONS_CONF
 from fleet.conf import ConfigError, merge_conf
+from fleet.features import DenseFeatures
 from fleet.report import Region, Report, cannot_compare
 
 log = logging.getLogger(__name__)
@@ -270,6 +272,14 @@ def _rescaled(f: Features, size: tuple[int, int]) -> Features:
     return Features(kp, f.scores, f.descriptors, (int(size[0]), int(size[1])), f.backend)
 
 
+def _digest(image: np.ndarray) -> bytes:
+    """Content key of an image (the dense-map cache's)."""
+    import hashlib
+
+    return hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest() + bytes(str(image.shape),
+                                                                                            "ascii")
+
+
 class Pipeline:
     """The detector: ``Pipeline(preset, conf, backend).compare(ref_image, query_image) -> Report``.
 
@@ -306,6 +316,7 @@ class Pipeline:
 
         self.segmenter = None
         self._dense_cache: OrderedDict[bytes, Any] = OrderedDict()  # image digest → dense map (``_dense``)
+        self._dense_lock = threading.Lock()  # the store extracts in several threads at its first start
         if self.conf["segmenter"] is not None:
             from detector.segment import get_segmenter
 
@@ -346,19 +357,41 @@ class Pipeline:
 
         return default_delta(self.backend)
 
+    @property
+    def wants_dense(self) -> bool:
+        """Whether this pipeline uses the backend's dense maps (the parallax method, a backend that has them):
+        then a reference's map from the store (``compare(..., ref_dense=)``) saves a network pass."""
+        return self.conf["method"] == "parallax" and hasattr(self.backend, "dense_map")
+
     def extract(self, image: np.ndarray | str | Path) -> Features:
-        return self.backend.extract(_validate_image(image, "input"))
+        """The backend's features of ``image``. A backend that computes its dense map in the same forward
+        pass (``extract_dense``) leaves that map in the dense cache, so the comparisons of this image with
+        its references (``_compare_parallax``) do not run the network again: the same result, one pass."""
+        return self.extract_with_dense(image)[0]
+
+    def extract_with_dense(self, image: np.ndarray | str | Path) -> tuple[Features, DenseFeatures | None]:
+        """``extract`` plus the raw dense map of the same pass (None when this pipeline uses none): the store
+        keeps a reference's map to send with it."""
+        image = _validate_image(image, "input")
+        if not self.wants_dense or not hasattr(self.backend, "extract_dense"):
+            return self.backend.extract(image), None
+        feats, blob = self.backend.extract_dense(image)
+        self.remember_dense(image, self.backend.dense_map(blob))
+        return feats, blob
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
-                query_feats: Features | None = None, delta: float | None = None, eps: float | None = None) -> Report:
+                query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
+                ref_dense: DenseFeatures | None = None) -> Report:
         """Compare ``query_image`` with ``ref_image`` (BGR/grey arrays or paths); see the module docstring.
 
-        ``delta`` / ``eps``: the camera's calibrated Δ and DBSCAN eps (the store's); None = the configured ones."""
-        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps)[0]
+        ``delta`` / ``eps``: the camera's calibrated Δ and DBSCAN eps (the store's); None = the configured ones.
+        ``ref_dense``: the reference's raw dense map from the store (``extract_with_dense``), used as the
+        reference's map instead of running the network on it (the same map)."""
+        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense)[0]
 
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
-                       query_feats: Features | None = None, delta: float | None = None, eps: float | None = None
-                       ) -> tuple[Report, Trace]:
+                       query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
+                       ref_dense: DenseFeatures | None = None) -> tuple[Report, Trace]:
         """``compare`` plus the intermediate results (for the panel)."""
         c = self.conf
         trace = Trace()
@@ -376,6 +409,12 @@ class Pipeline:
         qh, qw = query.shape[:2]
         fields["image_size"] = (qw, qh)
         rh, rw = ref.shape[:2]
+        if ref_dense is not None and (rw, rh) == (qw, qh) and self.wants_dense and ref_dense.backend == \
+                self.backend.name:
+            try:
+                self.remember_dense(ref, self.backend.dense_map(ref_dense))
+            except FeatureError as e:  # a map that does not fit: the network computes the reference's own
+                log.warning("reference dense map not used: %s", e)
         if (rw, rh) != (qw, qh):
             if abs(np.log((rw / rh) / (qw / qh))) > np.log(1.1):
                 return cannot_compare(
@@ -470,18 +509,23 @@ class Pipeline:
         """The backend's dense map of ``image``, kept for the last few images: the detector service and
         ``fleetwatch eval`` compare one query with a second reference (confirmation), and consecutive frames
         with the same reference, so a map is computed once per image, not once per comparison."""
-        import hashlib
-
-        key = hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest() + bytes(str(image.shape),
-                                                                                               "ascii")
-        if key in self._dense_cache:
-            self._dense_cache.move_to_end(key)
-            return self._dense_cache[key]
+        key = _digest(image)
+        with self._dense_lock:
+            if key in self._dense_cache:
+                self._dense_cache.move_to_end(key)
+                return self._dense_cache[key]
         dense = self.backend.dense(image)
-        self._dense_cache[key] = dense
-        while len(self._dense_cache) > 4:
-            self._dense_cache.popitem(last=False)
+        self.remember_dense(image, dense, key)
         return dense
+
+    def remember_dense(self, image: np.ndarray, dense: Any, key: bytes | None = None) -> None:
+        """Keep ``dense`` as the dense map of ``image`` (the last few images), for ``_dense``."""
+        key = key or _digest(image)
+        with self._dense_lock:
+            self._dense_cache[key] = dense
+            self._dense_cache.move_to_end(key)
+            while len(self._dense_cache) > 4:
+                self._dense_cache.popitem(last=False)
 
     def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, static: Matches,
                           ov: Any, fields: dict[str, Any], timings: dict[str, float], trace: Trace) -> Report:

@@ -21,7 +21,7 @@ from typing import Literal
 
 import msgspec
 
-from fleet.features import ENCODER, Features, decoder
+from fleet.features import ENCODER, DenseFeatures, Features, decoder
 from fleet.geometry import CameraModel, Pose
 from fleet.report import Report, ReportV1
 
@@ -115,6 +115,19 @@ class StoreStats(msgspec.Struct, tag="storestats"):
     dropped: int = 0
     alarm: str = ""
     alarm_since: float | None = None
+
+
+class FleetStatus(msgspec.Struct, tag="fleetstatus"):
+    """What the fleet as a whole is doing (``keys.fleet_status``), for the monitor's "preparing" banner.
+
+    ``state``: ``preparing`` (first start: clean run, reference features, calibration, workers) or ``running``;
+    ``step`` names the slow step, ``done`` / ``total`` its progress (total 0 = unknown)."""
+
+    state: str
+    step: str = ""
+    done: int = 0
+    total: int = 0
+    stamp: float = 0.0
     schema: int = SCHEMA_VERSION
 
 
@@ -128,6 +141,7 @@ class ReferenceQuery(msgspec.Struct, tag="refquery"):
     max_distance: float = 1.0
     max_angle_deg: float = 30.0
     backend: str = ""  # features of this backend are returned with each candidate
+    dense: int = 0  # the first this many candidates also carry the backend's dense map (if it has one)
     schema: int = SCHEMA_VERSION
 
 
@@ -140,6 +154,7 @@ class Keyframe(msgspec.Struct):
     angle_deg: float
     jpeg: bytes
     features: Features | None = None
+    dense: DenseFeatures | None = None  # asked for by ``ReferenceQuery.dense``
 
 
 class ReferenceReply(msgspec.Struct, tag="refreply"):
@@ -150,7 +165,7 @@ class ReferenceReply(msgspec.Struct, tag="refreply"):
     schema: int = SCHEMA_VERSION
 
 
-Message = Frame | PoseMsg | AnomalyReport | Stats | StoreStats | ReferenceQuery | ReferenceReply
+Message = Frame | PoseMsg | AnomalyReport | Stats | StoreStats | FleetStatus | ReferenceQuery | ReferenceReply
 
 
 class MessageError(ValueError):

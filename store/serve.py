@@ -23,15 +23,18 @@ What the store does, and why:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
 import logging
 import os
+import sys
 import threading
 import time
-from collections.abc import Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +45,7 @@ from detector.factory import build_pipeline
 from fleet import bus, images
 from fleet.conf import ConfigError, merge_conf
 from fleet.config import FleetConfig
-from fleet.features import Features
+from fleet.features import DenseFeatures, Features
 from fleet.geometry import Pose, StampedPose, interpolate
 
 log = logging.getLogger(__name__)
@@ -55,7 +58,38 @@ default_conf: dict[str, Any] = {
     "cache": True,  # cache features / calibration next to the run files
     "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
     "status_s": 5.0,  # StoreStats (recorder health) published this often
+    # reference dense maps kept in memory for the detectors (~0.6 MB each at 640×480 in bfloat16): computed
+    # with the features (the same network pass), sent with a keyframe when a query asks (ReferenceQuery.dense)
+    "dense_keep": 256,
+    "prepare_threads": 0,  # keyframes extracted at once at the first start (one torch thread each); 0 = one per core
+    # torch intra-op threads of the store process (0 = torch's default): its parallelism is its threads (queries,
+    # first-start extraction), and two intra-op threads on a shared 2-core host made one XFeat extraction
+    # 700-780 ms instead of ~45 ms CPU (BENCHMARKS.md, issue 10)
+    "torch_threads": 1,
 }
+
+
+def _usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` (0 = unchanged) for the block, when torch is loaded at all."""
+    torch = sys.modules.get("torch")
+    if not n or torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class StoreError(RuntimeError):
@@ -169,6 +203,7 @@ class _BackendState:
         self.fingerprint = fingerprint
         self.lock = threading.Lock()
         self.features: dict[str, Any] = {}  # keyframe id -> Features
+        self.dense: OrderedDict[str, Any] = OrderedDict()  # keyframe id -> DenseFeatures (the last dense_keep)
         self.calibration: dict[str, Any] = {}  # camera -> Calibration
         self.loaded_runs: set[str] = set()
         self.dirty_runs: set[str] = set()
@@ -205,6 +240,10 @@ class ReferenceStore:
             st = self._backends.get(name)
             if st is None:
                 pipe = self._factory(name)
+                n = int(self.serve_conf["torch_threads"])
+                torch = sys.modules.get("torch")
+                if n > 0 and torch is not None:  # after the backend's own setting: the store's wins
+                    torch.set_num_threads(n)
                 st = self._backends[name] = _BackendState(
                     pipe, _fingerprint(pipe, self.conf.detector.preset, self.conf.detector.pipeline))
             return st
@@ -234,6 +273,15 @@ class ReferenceStore:
                 log.info("%s: %d cached feature sets", p, len(blobs))
             except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as e:
                 log.warning("%s: unreadable feature cache (%s); re-extracting", p, e)
+        p = self._cache_path(run, st, "dense")
+        if p.is_file() and int(self.serve_conf["dense_keep"]) > 0:
+            try:
+                blobs = msgspec.msgpack.decode(p.read_bytes(), type=dict[str, bytes])
+                for k, v in blobs.items():
+                    self._keep_dense(st, k, DenseFeatures.from_bytes(v))
+                log.info("%s: %d cached dense maps", p, len(blobs))
+            except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as e:
+                log.warning("%s: unreadable dense-map cache (%s); recomputing on use", p, e)
 
     def save_cache(self, min_interval_s: float = 0.0) -> None:
         """Write the feature caches of runs that gained features (at most every ``min_interval_s``)."""
@@ -256,6 +304,15 @@ class ReferenceStore:
                         tmp.replace(p)
                     except OSError as e:
                         log.warning("cannot write feature cache %s: %s", p, e)
+                    dense = {k: st.dense[k].to_bytes() for k in ids if k in st.dense}
+                    if dense:
+                        p = self._cache_path(run, st, "dense")
+                        tmp = p.with_suffix(".tmp")
+                        try:
+                            tmp.write_bytes(msgspec.msgpack.encode(dense))
+                            tmp.replace(p)
+                        except OSError as e:
+                            log.warning("cannot write dense-map cache %s: %s", p, e)
 
     def features(self, name: str, frames: Iterable[RefFrame]) -> list[Any]:
         """Features of ``frames`` for backend ``name``, extracted on first use and cached."""
@@ -266,14 +323,54 @@ class ReferenceStore:
                 self._load_cache(st, f.run)
                 feats = st.features.get(f.keyframe_id)
                 if feats is None:
-                    try:
-                        img = images.decode(f.jpeg, "jpeg")
-                    except images.ImageError as e:
-                        raise StoreError(f"keyframe {f.keyframe_id}: {e}") from e
-                    feats = st.features[f.keyframe_id] = st.pipeline.extract(img)
-                    if f.run:
-                        st.dirty_runs.add(f.run)
+                    feats = self._extract(st, f)
             out.append(feats)
+        return out
+
+    def _extract(self, st: _BackendState, f: RefFrame) -> Any:
+        """Features of one keyframe (and, where the pipeline has one, its dense map from the same pass)."""
+        return self._put(st, f, *self._compute(st, f))
+
+    @staticmethod
+    def _compute(st: _BackendState, f: RefFrame) -> tuple[Any, Any]:
+        try:
+            img = images.decode(f.jpeg, "jpeg")
+        except images.ImageError as e:
+            raise StoreError(f"keyframe {f.keyframe_id}: {e}") from e
+        both = getattr(st.pipeline, "extract_with_dense", None)
+        return both(img) if both is not None else (st.pipeline.extract(img), None)
+
+    def _put(self, st: _BackendState, f: RefFrame, feats: Any, dense: Any) -> Any:
+        st.features[f.keyframe_id] = feats
+        if dense is not None:
+            self._keep_dense(st, f.keyframe_id, dense)
+        if f.run:
+            st.dirty_runs.add(f.run)
+        return feats
+
+    def _keep_dense(self, st: _BackendState, kid: str, dense: Any) -> None:
+        st.dense[kid] = dense
+        st.dense.move_to_end(kid)
+        while len(st.dense) > max(0, int(self.serve_conf["dense_keep"])):
+            st.dense.popitem(last=False)
+
+    def dense_maps(self, name: str, frames: Iterable[RefFrame]) -> list[Any]:
+        """Dense maps of ``frames`` for backend ``name`` (None where its pipeline has none); a map no longer
+        (or never) in memory is computed again with the features (the same result as the cached ones)."""
+        st = self.backend(name)
+        if not getattr(st.pipeline, "wants_dense", False):
+            return [None for _ in frames]
+        out = []
+        for f in frames:
+            with st.lock:
+                self._load_cache(st, f.run)
+                d = st.dense.get(f.keyframe_id)
+                if d is None:
+                    self._extract(st, f)
+                    d = st.dense.get(f.keyframe_id)
+                else:
+                    st.dense.move_to_end(f.keyframe_id)
+            out.append(d)
         return out
 
     def calibration(self, camera: str, name: str) -> Any | None:
@@ -333,27 +430,59 @@ class ReferenceStore:
         pairs = [(frames[i], frames[j]) for i, j in chosen if frames[j].stamp > frames[i].stamp]
         return pairs, rule
 
-    def prepare(self, name: str, stop_event: Any = None) -> bool:
+    def prepare(self, name: str, stop_event: Any = None, progress: Any = None) -> bool:
         """Extract every keyframe's features and calibrate every camera for ``name`` (then cache).
 
-        Returns False when ``stop_event`` interrupted it (what was extracted is cached all the same).
+        ``progress(step, done, total)`` is told after every keyframe and calibration (the first start of
+        ``fleetwatch up`` shows it). Returns False when ``stop_event`` interrupted it (what was extracted is
+        cached all the same).
         """
         t0 = time.perf_counter()
         last_log = t0
-        for cam, frames in self.by_camera.items():
-            for i, f in enumerate(frames):
-                if stop_event is not None and stop_event.is_set():
-                    self.save_cache()
-                    return False
-                self.features(name, [f])
-                self.save_cache(min_interval_s=30.0)  # an interrupted first start keeps what it extracted
-                if time.perf_counter() - last_log > 10.0:
-                    last_log = time.perf_counter()
-                    log.info("camera %s: features of %d/%d keyframes", cam, i + 1, len(frames))
-            self.save_cache()
-            if stop_event is not None and stop_event.is_set():
-                return False
+        total = len(self)
+        done = 0
+
+        def tell(step: str, i: int, n: int) -> None:
+            if progress is not None:
+                try:
+                    progress(step, i, n)
+                except Exception:  # noqa: BLE001 - a broken progress sink must not stop the store
+                    log.debug("progress sink failed", exc_info=True)
+
+        st = self.backend(name)
+        frames = [f for v in self.by_camera.values() for f in v]
+        with st.lock:
+            for run in sorted({f.run for f in frames}):
+                self._load_cache(st, run)  # cached features first: a file read
+            missing = [f for f in frames if f.keyframe_id not in st.features]
+        done = total - len(missing)
+        step = f"reference features ({name})"
+        tell(step, done, total)
+        n_par = int(self.serve_conf["prepare_threads"]) or _usable_cores()
+        with _torch_threads(1 if n_par > 1 else 0), ThreadPoolExecutor(max(1, n_par), "store-prepare") as ex:
+            # one keyframe per core at a time, one torch thread each (2.4-3.1× faster than one keyframe at a
+            # time with two torch threads, measured on the 2-core machine under load: BENCHMARKS.md)
+            pending = {ex.submit(self._compute, st, f): f for f in missing}
+            try:
+                for fut in as_completed(pending):
+                    with st.lock:
+                        self._put(st, pending[fut], *fut.result())
+                    done += 1
+                    tell(step, done, total)
+                    if stop_event is not None and stop_event.is_set():
+                        return False
+                    self.save_cache(min_interval_s=30.0)  # an interrupted first start keeps what it extracted
+                    if time.perf_counter() - last_log > 3.0:
+                        last_log = time.perf_counter()
+                        log.info("%s: %d/%d keyframes, %.0f s", step, done, total, last_log - t0)
+            finally:
+                for fut in pending:
+                    fut.cancel()
+                self.save_cache()
+        for i, cam in enumerate(self.by_camera):
+            tell(f"self-calibrating Δ and eps ({name})", i, len(self.by_camera))
             self.calibration(cam, name)
+            tell(f"self-calibrating Δ and eps ({name})", i + 1, len(self.by_camera))
         log.info("backend %s ready for %d keyframes in %.1f s", name, len(self), time.perf_counter() - t0)
         return True
 
@@ -385,8 +514,12 @@ class ReferenceStore:
             delta = None if cal is None else float(cal.delta)
             eps = None if cal is None or cal.eps is None else float(cal.eps)
             self.save_cache(min_interval_s=30.0)  # lazily extracted features: persisted now and then, and at exit
-        kfs = [Keyframe(f.keyframe_id, f.camera, f.stamp, f.camera_pose, c.distance, c.angle_deg, f.jpeg, ft)
-               for f, c, ft in zip(chosen, cands, feats, strict=True)]
+        dense: list[Any] = [None] * len(chosen)
+        n_dense = min(max(0, int(getattr(q, "dense", 0))), len(chosen))
+        if q.backend and n_dense:
+            dense[:n_dense] = self.dense_maps(q.backend, chosen[:n_dense])
+        kfs = [Keyframe(f.keyframe_id, f.camera, f.stamp, f.camera_pose, c.distance, c.angle_deg, f.jpeg, ft, dm)
+               for f, c, ft, dm in zip(chosen, cands, feats, dense, strict=True)]
         return ReferenceReply(kfs, delta=delta, eps=eps)
 
     def calibrations(self, name: str, camera: str | None = None) -> dict[str, Any]:
@@ -446,8 +579,12 @@ def _reply_calibration(store: ReferenceStore, query: Any, default_backend: str) 
 def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event: Any = None, *,
          serve_conf: dict[str, Any] | None = None, ready_event: Any = None, session: Any = None,
          connect: Sequence[str] | None = None, listen: Sequence[str] | None = None,
-         store: ReferenceStore | None = None, pipeline_factory: Any = None) -> int:
+         store: ReferenceStore | None = None, pipeline_factory: Any = None, progress_out: Any = None) -> int:
     """Serve the clean runs until ``stop_event``; ``ready_event`` is set once queries are answered.
+
+    ``progress_out`` (anything with ``put_nowait``, e.g. a multiprocessing queue) gets ``(step, done,
+    total)`` tuples while the runs load and the features and calibration are prepared; a full queue drops
+    them (progress is advice, never a reason to wait).
 
     ``runs`` default to ``store.runs`` of the config (relative to ``store.root``). A given ``session`` is
     used as is (not closed); otherwise the bus is joined (``bus.join`` with ``connect`` / ``listen``) once
@@ -458,15 +595,28 @@ def main(conf: FleetConfig, runs: Sequence[str | Path] | None = None, stop_event
 
     stop_event = stop_event or threading.Event()
     sconf = merge_conf(default_conf, serve_conf, "store serve")
+
+    def progress(step: str, done: int, total: int) -> None:
+        if progress_out is not None:
+            try:
+                progress_out.put_nowait((step, int(done), int(total)))
+            except Exception:  # noqa: BLE001 - queue.Full and friends: drop this update
+                pass
+
     if store is None:
         paths = [Path(p) for p in runs] if runs else [conf.path(conf.store.root) / r for r in conf.store.runs]
         if not paths:
             raise ConfigError("store serve: no clean run given (--run FILE.mcap or store.runs in fleet.toml)")
         frames: list[RefFrame] = []
-        for p in paths:
+        for i, p in enumerate(paths):
+            progress("loading the clean runs", i, len(paths))
             frames += load_run(p, conf, sconf["max_pose_gap_s"])
+        progress("loading the clean runs", len(paths), len(paths))
         store = ReferenceStore(frames, conf, sconf, pipeline_factory)
-    if sconf["eager"] and not store.prepare(conf.detector.backend, stop_event):
+        if sconf["eager"]:
+            progress(f"loading the {conf.detector.backend} models", 0, 0)
+            store.backend(conf.detector.backend)  # the models load now, under their own progress step
+    if sconf["eager"] and not store.prepare(conf.detector.backend, stop_event, progress):
         log.info("store stopped while preparing features")
         return 0
     pool = ThreadPoolExecutor(max_workers=int(sconf["workers"]), thread_name_prefix="store-query")

@@ -105,6 +105,14 @@ function setStatus(st) {
   const box = $("#store-alarm");
   box.hidden = !alarm;
   box.textContent = alarm ? `store: ${alarm} — ${st.store.pending} reports waiting, ${st.store.dropped} dropped` : "";
+  // "preparing" while `fleetwatch up` builds the clean run, reference features, calibration and workers
+  const banner = $("[data-testid=preparing]");
+  const f = st.fleet;
+  banner.hidden = !(f && f.state === "preparing");
+  if (!banner.hidden) {
+    const pct = f.total > 0 ? ` ${f.done}/${f.total} (${Math.round((100 * f.done) / f.total)} %)` : "";
+    banner.querySelector(".label").textContent = `preparing: ${f.step}${pct}`;
+  }
 }
 
 // ------------------------------------------------------------------------------------------ live stream
