@@ -37,7 +37,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-_STOP = object()
+_STOPPED = threading.Event()  # a stop that has happened: ``_drain`` writes what is queued and returns
+_STOPPED.set()
 
 
 @dataclass
@@ -47,6 +48,7 @@ class RecordCounts:
     reports: int = 0
     bad: int = 0  # messages that did not decode or did not match their key
     rejected: int = 0  # of which images refused from their header (pixel cap, size, format): also in bad
+    dropped: int = 0  # samples that found the recorder's queue full (the disk far slower than the bus)
     by_camera: dict[str, int] = field(default_factory=dict)
 
 
@@ -87,23 +89,20 @@ def _drain(q: queue.Queue, writer: RunWriter, counts: RecordCounts, robot_id: st
            end: float | None, flush_s: float, kinds: tuple[type, ...],
            before_first: Callable[[float], None] | None = None,
            sizes: dict[tuple[str, str], tuple[int, int]] | None = None) -> None:
-    """Write queued samples until the stop marker; ``before_first(stamp)`` runs before the first write."""
+    """Write queued samples until ``stop`` (or ``end``), then what is still queued; ``before_first(stamp)``
+    runs before the first write."""
     last_flush = time.monotonic()
-    stopping = False
     while True:
-        if not stopping and (stop.is_set() or (end is not None and time.monotonic() >= end)):
-            stopping = True
-            q.put(_STOP)
+        stopping = stop.is_set() or (end is not None and time.monotonic() >= end)
         try:
-            item = q.get(timeout=0.1)
+            key, data = q.get_nowait() if stopping else q.get(timeout=0.1)
         except queue.Empty:
+            if stopping:
+                return
             if time.monotonic() - last_flush >= flush_s:
                 writer.flush()
                 last_flush = time.monotonic()
             continue
-        if item is _STOP:
-            return
-        key, data = item
         try:
             msg = _decode_sample(key, data, robot_id, sizes)
         except (messages.MessageError, images.ImageError) as e:
@@ -126,9 +125,19 @@ def _drain(q: queue.Queue, writer: RunWriter, counts: RecordCounts, robot_id: st
             counts.reports += 1
 
 
-def _enqueue(q: queue.Queue):
+QUEUE_MAX = 2000  # samples waiting for the writer (~1.5 min of 2 cameras at 10 Hz with poses); beyond: dropped
+
+
+def _enqueue(q: queue.Queue, counts: RecordCounts):
+    """The subscriber callback: never blocks Zenoh's thread; a sample that finds the queue full is counted."""
     def callback(sample: Any) -> None:
-        q.put((str(sample.key_expr), sample.payload.to_bytes()))
+        try:
+            q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            counts.dropped += 1
+            if counts.dropped in (1, 10) or counts.dropped % 1000 == 0:
+                log.warning("recorder: queue full (%d samples waiting), %d sample(s) dropped so far", q.maxsize,
+                            counts.dropped)
 
     return callback
 
@@ -148,7 +157,7 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.
     sizes = {(robot_id, c.name): (c.intrinsics.width, c.intrinsics.height) for c in robot.cameras}
     stop = stop_event if stop_event is not None else threading.Event()
     counts = RecordCounts()
-    q: queue.Queue = queue.Queue()
+    q: queue.Queue = queue.Queue(QUEUE_MAX)
     meta = {"site": conf.site, "robot_id": robot_id, "kind": "recording"}
     info_written = False
 
@@ -162,7 +171,7 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.
     with RunWriter(out, metadata=meta, flush_s=flush_s, views=views) as writer:
         writer.flush()
         with bus.joined(conf.bus, session, connect=connect, listen=listen) as sess:
-            sub = sess.declare_subscriber(keys.robot_all(conf.site, robot_id), _enqueue(q))
+            sub = sess.declare_subscriber(keys.robot_all(conf.site, robot_id), _enqueue(q, counts))
             log.info("recording robot %s of site %s into %s", robot_id, conf.site, out)
             if ready_event is not None:
                 ready_event.set()
@@ -171,15 +180,13 @@ def record(conf: FleetConfig, robot_id: str, out: str | Path, *, session: zenoh.
                 _drain(q, writer, counts, robot_id, stop, end, flush_s, (Frame, PoseMsg), camera_info, sizes)
             finally:
                 sub.undeclare()
-        # samples that arrived between the stop marker and undeclare
-        while not q.empty():
-            q.put(_STOP)
-            _drain(q, writer, counts, robot_id, threading.Event(), None, flush_s, (Frame, PoseMsg),
-                   None if info_written else camera_info, sizes)
+        # samples that arrived between the stop and undeclare
+        _drain(q, writer, counts, robot_id, _STOPPED, None, flush_s, (Frame, PoseMsg),
+               None if info_written else camera_info, sizes)
         if not info_written:  # an empty recording still says which cameras it was for
             camera_info(time.time())
-    log.info("recorded %d frames %s, %d poses into %s (%d bad messages skipped)", counts.frames,
-             counts.by_camera, counts.poses, out, counts.bad)
+    log.info("recorded %d frames %s, %d poses into %s (%d bad messages skipped, %d dropped: queue full)",
+             counts.frames, counts.by_camera, counts.poses, out, counts.bad, counts.dropped)
     return counts
 
 
@@ -190,16 +197,15 @@ def record_anomalies(session: Any, writer: RunWriter, site: str, stop_event: thr
     Blocks; run it in a thread of the store service. The caller owns ``session`` and ``writer``.
     """
     counts = RecordCounts()
-    q: queue.Queue = queue.Queue()
-    sub = session.declare_subscriber(keys.all_anomalies(site), _enqueue(q))
+    q: queue.Queue = queue.Queue(QUEUE_MAX)
+    sub = session.declare_subscriber(keys.all_anomalies(site), _enqueue(q, counts))
     try:
         _drain(q, writer, counts, None, stop_event, None, flush_s, (AnomalyReport,))
     finally:
         sub.undeclare()
-    while not q.empty():
-        q.put(_STOP)
-        _drain(q, writer, counts, None, threading.Event(), None, flush_s, (AnomalyReport,))
-    log.info("recorded %d anomaly reports of site %s (%d bad skipped)", counts.reports, site, counts.bad)
+    _drain(q, writer, counts, None, _STOPPED, None, flush_s, (AnomalyReport,))
+    log.info("recorded %d anomaly reports of site %s (%d bad skipped, %d dropped: queue full)", counts.reports, site,
+             counts.bad, counts.dropped)
     return counts
 
 

@@ -683,3 +683,21 @@ def test_a_full_disk_is_a_visible_alarm_and_recording_resumes(tmp_path, monkeypa
     seqs = sorted(m.seq for p in sorted(tmp_path.glob("anomalies*.mcap")) for m in mcap_io.read_messages(p)
                   if isinstance(m, messages.AnomalyReport))
     assert seqs == list(range(7)), seqs  # nothing heard was lost, nothing written twice
+
+
+def test_the_recorders_queue_is_bounded_and_a_full_one_drops_and_counts():
+    """The subscriber callback runs on Zenoh's thread: with the disk far behind the bus it must neither block
+    nor grow memory without bound — a sample that finds the queue full is dropped and counted."""
+    import queue
+    import types
+
+    from store.record import RecordCounts, _enqueue
+
+    q: queue.Queue = queue.Queue(2)
+    counts = RecordCounts()
+    cb = _enqueue(q, counts)
+    sample = types.SimpleNamespace(key_expr="fleet/@v1/s/r1/pose",
+                                   payload=types.SimpleNamespace(to_bytes=lambda: b"x"))
+    for _ in range(5):
+        cb(sample)
+    assert q.qsize() == 2 and counts.dropped == 3
