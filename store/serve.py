@@ -209,6 +209,17 @@ class _BackendState:
         self.dirty_runs: set[str] = set()
 
 
+
+def _write_cache(path: Path, blobs: dict[str, bytes], what: str) -> None:
+    """Write a cache file atomically (temporary file, then rename); a failure is a warning, not fatal."""
+    tmp = path.with_suffix(".tmp")
+    try:
+        tmp.write_bytes(msgspec.msgpack.encode(blobs))
+        tmp.replace(path)
+    except OSError as e:
+        log.warning("cannot write %s cache %s: %s", what, path, e)
+
+
 class ReferenceStore:
     """Keyframes by camera, features and Δ per backend; thread-safe answers to ``ReferenceQuery``."""
 
@@ -296,23 +307,11 @@ class ReferenceStore:
                 runs, st.dirty_runs = st.dirty_runs, set()
                 for run in runs:
                     ids = {f.keyframe_id for v in self.by_camera.values() for f in v if f.run == run}
-                    blobs = {k: st.features[k].to_bytes() for k in ids if k in st.features}
-                    p = self._cache_path(run, st, "features")
-                    tmp = p.with_suffix(".tmp")
-                    try:
-                        tmp.write_bytes(msgspec.msgpack.encode(blobs))
-                        tmp.replace(p)
-                    except OSError as e:
-                        log.warning("cannot write feature cache %s: %s", p, e)
+                    _write_cache(self._cache_path(run, st, "features"),
+                                 {k: st.features[k].to_bytes() for k in ids if k in st.features}, "feature")
                     dense = {k: st.dense[k].to_bytes() for k in ids if k in st.dense}
                     if dense:
-                        p = self._cache_path(run, st, "dense")
-                        tmp = p.with_suffix(".tmp")
-                        try:
-                            tmp.write_bytes(msgspec.msgpack.encode(dense))
-                            tmp.replace(p)
-                        except OSError as e:
-                            log.warning("cannot write dense-map cache %s: %s", p, e)
+                        _write_cache(self._cache_path(run, st, "dense"), dense, "dense-map")
 
     def features(self, name: str, frames: Iterable[RefFrame]) -> list[Any]:
         """Features of ``frames`` for backend ``name``, extracted on first use and cached."""
