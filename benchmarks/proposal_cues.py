@@ -31,7 +31,8 @@ from detector.regions import DEFAULT_CONF  # noqa: E402
 from fleet.dataset import load_dataset  # noqa: E402
 from fleet.geometry import box_iou  # noqa: E402
 
-RELAXED = {"min_unmatched": 0, "margin": 0, "min_change": 0, "max_ncc": 1.1, "min_descriptor": 0, "min_context": 0}
+RELAXED = {"min_unmatched": 0, "margin": 0, "ratio": 0, "min_change": 0, "max_ncc": 1.1, "min_descriptor": 0,
+           "min_context": 0}
 CUES = ("keypoints", "change", "ncc", "descriptor", "context")
 
 
@@ -59,7 +60,8 @@ class Recording(Pipeline):
 def fails(p: dict[str, Any], c: dict[str, Any]) -> tuple[str, ...]:
     """The default thresholds' tests that proposal ``p`` fails (the soft cues all required: votes = 3)."""
     out = []
-    if p["n_unmatched"] < c["min_unmatched"] or p["n_unmatched"] - p["n_matched"] < c["margin"]:
+    if (p["n_unmatched"] < c["min_unmatched"] or p["n_unmatched"] - p["n_matched"] < c["margin"]
+            or p["n_unmatched"] < c["ratio"] * p["n_matched"]):
         out.append("keypoints")
     if p["change"] < c["min_change"]:
         out.append("change")

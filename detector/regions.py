@@ -12,10 +12,17 @@ the background between them joins into frame-sized components, and cutting them 
    depth edges next to an object (``tests/test_parallax.py``).
 2. **Verification** (``verify``): a proposal is a change only when
    - the paper's rule holds at region level on the side that holds the foreign thing: its unmatched
-     keypoints number at least ``min_unmatched`` and outnumber its matched ones by ``margin`` ("matched" =
-     a static match at any depth, ``detector.registration``), counting the query's keypoints in the box or
-     the reference's mapped into it, whichever side has more unmatched ones (an added object also hides
-     reference points, a removed one reveals query points, so the counts do not tell the kind);
+     keypoints number at least ``min_unmatched`` and outnumber its matched ones by ``margin`` and by a
+     factor ``ratio`` ("matched" = a static match at any depth, ``detector.registration``), counting the
+     query's keypoints in the box or the reference's mapped into it, whichever side has more unmatched
+     ones (an added object also hides reference points, a removed one reveals query points, so the counts
+     do not tell the kind). The factor is there because a difference does not scale with the box: a new
+     object occludes what the reference saw behind it, so the static matches in its box are only the
+     background left in the box around its outline, a small share whatever its size, while a large box
+     over parallax the registration missed (a foreground post, a chair at a large baseline) holds many
+     static matches and still passes any fixed margin (117 unmatched against 44 matched on a TUM
+     change-free pair). Three to one removed a sixth of the TUM false regions on this host and no true
+     region on the dev set (BENCHMARKS.md);
    - the mean photometric change inside is at least ``min_change``;
    - its content has no counterpart nearby in the other image: the best normalised cross-correlation of
      the box's patch within ±``search`` px of the other (registered) image, taken both ways, stays at or
@@ -61,6 +68,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "max_frac": 0.25,  # proposals larger than this share of the frame are a failed registration, not objects
     "min_unmatched": 12,  # unmatched keypoints a region needs on its side (the paper's rule, region level)
     "margin": 3,  # … and by how many they must outnumber the matched ones (the paper: 1 per instance)
+    "ratio": 3.0,  # … and by what factor (scale-free: a big box over missed parallax passes any margin)
     "min_change": 0.7,  # mean photometric change inside
     "max_ncc": 0.6,  # best NCC of the box's content within ±search px of the other image, both ways
     "search": 32,  # px (full resolution) searched for the content's counterpart
@@ -162,7 +170,8 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         p.kind = "added"
         p.n_unmatched, p.n_matched = (uq, mq) if uq >= ur else (ur, mr)
         fails, soft = [], []
-        if p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]:
+        if (p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]
+                or p.n_unmatched < c["ratio"] * p.n_matched):
             fails.append(f"keypoints: {p.n_unmatched} unmatched, {p.n_matched} matched")
         p.context = context_share(r_kp, r_matched, full)
         if p.context < c["min_context"]:

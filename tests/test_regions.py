@@ -108,6 +108,33 @@ def test_a_change_whose_surroundings_the_reference_does_not_see_is_not_reported(
     assert "surroundings not seen" in one(unseen).why
 
 
+def test_the_keypoint_rule_scales_with_the_box():
+    """A new object hides what the reference saw behind it: few static matches in its box, whatever its
+    size. A big box over parallax the registration missed holds many and passes any fixed margin; the
+    ratio refuses it."""
+    rng = np.random.default_rng(5)
+    scale = 0.5
+    q = rng.uniform(0, 255, (240, 320)).astype(np.float32)  # content with no counterpart in the reference
+    r = np.full((240, 320), 100, np.float32)
+    mask = np.zeros((240, 320), bool)
+    mask[60:180, 60:200] = True
+    r_kp = rng.uniform(0, 640, (800, 2)).astype(np.float32) * [1, 0.75]
+    r_matched = np.ones(len(r_kp), bool)  # surroundings seen: only the keypoint rule decides
+
+    def one(n_unmatched, n_matched):
+        q_kp = np.c_[rng.uniform(122, 398, n_unmatched + n_matched),
+                     rng.uniform(122, 358, n_unmatched + n_matched)].astype(np.float32)
+        q_matched = np.arange(len(q_kp)) >= n_unmatched
+        p = Proposal(mask, (60, 60, 200, 180), 0.9)
+        verify([p], dict(DEFAULT_CONF), scale, q, r, q_kp, q_matched, r_kp, r_matched, None, (1, 1))
+        return p
+
+    assert one(60, 2).why == ""  # an object: its box's static matches are background at its outline
+    large = one(117, 44)  # a TUM change-free pair's false region: margin 73, ratio 2.7
+    assert large.n_unmatched - large.n_matched >= DEFAULT_CONF["margin"]
+    assert large.why.startswith("keypoints: 117 unmatched, 44 matched")
+
+
 def test_suppress_keeps_the_most_changed_of_overlapping_regions():
     shape = (100, 100)
     props = propose(_blob(shape, 50, 50, 8, 0.9).astype(np.float32), np.ones(shape, bool), dict(DEFAULT_CONF), 1.0)
