@@ -21,8 +21,8 @@ the background between them joins into frame-sized components, and cutting them 
      background left in the box around its outline, a small share whatever its size, while a large box
      over parallax the registration missed (a foreground post, a chair at a large baseline) holds many
      static matches and still passes any fixed margin (117 unmatched against 44 matched on a TUM
-     change-free pair). Three to one removed a sixth of the TUM false regions on this host and no true
-     region on the dev set (BENCHMARKS.md);
+     change-free pair). On a host computing in fp32, three to one removed 4 of the 25 false regions on
+     the TUM change-free pairs and no true region of the dev set (BENCHMARKS.md);
    - the mean photometric change inside is at least ``min_change``;
    - its content has no counterpart nearby in the other image: the best normalised cross-correlation of
      the box's patch within ±``search`` px of the other (registered) image, taken both ways, stays at or
