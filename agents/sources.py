@@ -203,8 +203,12 @@ class SimSource(Source):
     def __init__(self, spec: str, site: str, seed: int = 0, kind: str = "query", *, run_seed: int = 0,
                  path: str = "main", n_frames: int | None = None, duration: float | None = None,
                  nuisances: str | None = None, changes: str | None = None,
-                 cameras: dict[str, CameraSpec] | None = None, pose_rate_hz: float = 20.0) -> None:
+                 cameras: dict[str, CameraSpec] | None = None, pose_rate_hz: float = 20.0,
+                 render_workers: int = 1) -> None:
         super().__init__(spec)
+        # > 1: frames rendered ahead in that many processes, for writing a whole pass offline (the first
+        # start's clean run); a live agent keeps 1 and renders each frame when it is due
+        self.render_workers = max(1, int(render_workers))
         if kind not in ("reference", "query"):
             raise SourceError(f"source {spec!r}: kind {kind!r}; expected reference or query")
         from agents import sim
@@ -234,10 +238,40 @@ class SimSource(Source):
         return list(next(iter(self.runs.values())).poses)
 
     def events(self) -> Iterator[Event]:
-        streams = [((f.stamp, name, ImageEvent(f.stamp, name, image=f.image)) for f in run.frames())
+        w = self.render_workers
+        streams = [((f.stamp, name, ImageEvent(f.stamp, name, image=f.image))
+                    for f in (run.frames() if w <= 1 else render_parallel(run, w)))
                    for name, run in self.runs.items()]
         frames = (ev for _, _, ev in heapq.merge(*streams, key=lambda t: (t[0], t[1])))
         return _merge(self.poses, prefetched(frames))
+
+
+_RUN: Any = None  # the pass a rendering worker process renders frames of (set once by its initializer)
+
+
+def _init_render(run_bytes: bytes) -> None:
+    import pickle
+
+    global _RUN
+    _RUN = pickle.loads(run_bytes)
+
+
+def _render(i: int) -> Any:
+    return _RUN.frame(i)
+
+
+def render_parallel(run: Any, workers: int) -> Iterator[Any]:
+    """``run.frames()`` rendered by ``workers`` spawned processes, in order, identical frame for frame
+    (each frame's noise is seeded by its index). Spawned, not forked: the caller may hold a Zenoh session,
+    whose threads a fork would copy mid-lock."""
+    import multiprocessing as mp
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor
+
+    _ = run.scene  # prepared once here, so each worker gets it with the pass
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_render,
+                             initargs=(pickle.dumps(run),)) as pool:
+        yield from pool.map(_render, range(len(run)), chunksize=4)
 
 
 def open_source(spec: str, cameras: dict[str, CameraSpec] | None = None, pose_rate_hz: float = 20.0,

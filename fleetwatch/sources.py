@@ -33,17 +33,20 @@ def write_sim_run(path: str | Path, site: str, seed: int, robot_id: str, camera_
                   kind: str = "reference", *, run_seed: int = 0, sim_path: str = "main", n_frames: int | None = None,
                   duration: float | None = None, pose_rate_hz: float = 20.0, nuisances: str | None = None,
                   encoding: str = "jpeg", jpeg_quality: int = 90, views: bool = True,
-                  progress: Any = None) -> record.RecordCounts:
+                  progress: Any = None, workers: int = 1) -> record.RecordCounts:
     """Write one simulated pass of sim site ``site`` (e.g. ``office``) for ``robot_id`` straight to MCAP.
 
     ``seed`` builds the site, ``run_seed`` the pass (noise, changes); ``sim_path`` is the route ("main",
     "second"). Frames are encoded as the agent would publish them, so a clean run exported here and one
     recorded from the bus are interchangeable for the store. Stamps are the simulator's clock.
+    ``workers``: rendering processes (the frames are the same for any number; spawning them costs ~2 s,
+    so it pays for a whole pass, not for a few frames).
     """
     cams = {c.name: (c.intrinsics, c.extrinsics, c.rate_hz) for c in camera_conf}
     src = robot_sources.SimSource(f"sim:{site}:seed={seed}:kind={kind}", site, seed=seed, kind=kind,
                                   run_seed=run_seed, path=sim_path, n_frames=n_frames, duration=duration,
-                                  nuisances=nuisances, cameras=cams, pose_rate_hz=pose_rate_hz)
+                                  nuisances=nuisances, cameras=cams, pose_rate_hz=pose_rate_hz,
+                                  render_workers=workers)
     meta = {"robot_id": robot_id, "kind": kind, "sim_site": site, "seed": str(seed), "run_seed": str(run_seed),
             "path": sim_path}
     total = sum(len(r) for r in src.runs.values())

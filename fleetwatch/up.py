@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -75,7 +76,8 @@ def clean_runs(conf: FleetConfig, sim_site: str, seed: int, duration: float | No
         t0 = time.monotonic()
         tmp = path.with_suffix(".partial.mcap")
         counts = write_sim_run(tmp, sim_site, seed, robot.robot_id, list(robot.cameras), kind="reference",
-                               pose_rate_hz=robot.pose_rate_hz, duration=duration, progress=progress)
+                               pose_rate_hz=robot.pose_rate_hz, duration=duration, progress=progress,
+                               workers=os.cpu_count() or 1)  # the first start's slowest step: every core
         tmp.replace(path)
         print(f"  {counts.frames} frames, {counts.poses} poses in {time.monotonic() - t0:.0f} s", file=out, flush=True)
     return [path]

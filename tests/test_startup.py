@@ -131,3 +131,28 @@ def test_rendering_the_clean_run_reports_frames_done_of_total(tmp_path):
                            duration=2.0, progress=lambda d, n: seen.append((d, n)))
     assert seen and seen[-1] == (counts.frames, counts.frames)
     assert [d for d, _ in seen] == list(range(1, counts.frames + 1))
+
+
+def test_the_clean_run_rendered_on_every_core_is_the_same_run(tmp_path):
+    """The first start renders its clean run in one process per core: what the store then loads must
+    not depend on how many rendered it (each frame's noise is seeded by its index)."""
+    from conftest import fleet_toml
+    from mcap.reader import make_reader
+
+    from fleet import config
+    from fleetwatch.sources import write_sim_run
+
+    conf = config.loads(fleet_toml("tcp/127.0.0.1:1", ["r1"]), "t", str(tmp_path))
+    cams = list(conf.robot("r1").cameras)
+    done: list[tuple[int, int]] = []
+    one = write_sim_run(tmp_path / "one.mcap", "demo", 0, "r1", cams, kind="reference", duration=3.0)
+    two = write_sim_run(tmp_path / "two.mcap", "demo", 0, "r1", cams, kind="reference", duration=3.0, workers=2,
+                        progress=lambda d, n: done.append((d, n)))
+
+    def messages_of(path: Path) -> list[tuple[str, int, bytes]]:
+        with path.open("rb") as f:
+            return [(ch.topic, m.log_time, m.data) for _, ch, m in make_reader(f).iter_messages()]
+
+    assert one.frames == two.frames > 10 and one.poses == two.poses
+    assert messages_of(tmp_path / "one.mcap") == messages_of(tmp_path / "two.mcap")
+    assert done and done[-1] == (two.frames, two.frames)
