@@ -260,18 +260,30 @@ def _render(i: int) -> Any:
     return _RUN.frame(i)
 
 
-def render_parallel(run: Any, workers: int) -> Iterator[Any]:
+def render_parallel(run: Any, workers: int, ahead: int = 4) -> Iterator[Any]:
     """``run.frames()`` rendered by ``workers`` spawned processes, in order, identical frame for frame
-    (each frame's noise is seeded by its index). Spawned, not forked: the caller may hold a Zenoh session,
-    whose threads a fork would copy mid-lock."""
+    (each frame's noise is seeded by its index). At most ``ahead`` frames per worker are in flight, so a
+    long pass never piles up in memory, and a consumer that stops early leaves nothing rendering.
+    Spawned, not forked: the caller may hold a Zenoh session, whose threads a fork would copy mid-lock."""
     import multiprocessing as mp
     import pickle
+    from collections import deque
     from concurrent.futures import ProcessPoolExecutor
 
     _ = run.scene  # prepared once here, so each worker gets it with the pass
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_render,
                              initargs=(pickle.dumps(run),)) as pool:
-        yield from pool.map(_render, range(len(run)), chunksize=4)
+        pending: deque = deque()
+        nxt = 0
+        try:
+            while nxt < len(run) or pending:
+                while nxt < len(run) and len(pending) < ahead * workers:
+                    pending.append(pool.submit(_render, nxt))
+                    nxt += 1
+                yield pending.popleft().result()
+        finally:
+            for f in pending:
+                f.cancel()
 
 
 def open_source(spec: str, cameras: dict[str, CameraSpec] | None = None, pose_rate_hz: float = 20.0,
