@@ -21,8 +21,6 @@ child ends, so start children from a thread that lives as long as they should (t
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import ctypes.util
 import logging
 import multiprocessing as mp
 import multiprocessing.connection
@@ -34,11 +32,12 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
+from fleet.lifecycle import set_parent_death_signal
+
 log = logging.getLogger(__name__)
 
 SPAWN = mp.get_context("spawn")
 GRACE_S = 30.0  # after a stop signal, a child that has not finished is ended this much later
-_PR_SET_PDEATHSIG = 1
 
 
 class _SignalPipe:
@@ -82,17 +81,6 @@ class _SignalPipe:
             os.close(self.w)
 
 
-def _set_parent_death_signal(signum: int) -> bool:
-    """Linux: have the kernel send ``signum`` to this process when its parent dies; False elsewhere."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        return libc.prctl(_PR_SET_PDEATHSIG, signum, 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
-
 def _child_entry(target: Callable[..., Any], args: tuple, kwargs: dict, stop_event: Any,
                  log_level: int, parent_pid: int | None = None, grace_s: float = GRACE_S) -> None:
     """Runs in the spawned child: SIGTERM/SIGINT/parent death → stop event (set by a thread, not a handler)."""
@@ -123,7 +111,7 @@ def _child_entry(target: Callable[..., Any], args: tuple, kwargs: dict, stop_eve
                        lambda: begin_stop("parent process died"))
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, pipe.handler)
-    _set_parent_death_signal(signal.SIGTERM)
+    set_parent_death_signal(signal.SIGTERM)
     if parent_pid is not None and os.getppid() != parent_pid:  # it died before prctl took effect
         begin_stop("parent process died before start-up")
     try:

@@ -437,6 +437,52 @@ def test_kill_9_of_the_parent_leaves_no_child(tmp_path):
         wait_until(lambda: not any(alive(pid) for pid in pids), 10, "orphans to exit")
 
 
+RENDER_SCRIPT = """
+import sys
+sys.path.insert(0, {root!r})
+from fleet import config
+from fleetwatch.sources import write_sim_run
+
+if __name__ == "__main__":
+    conf = config.load({toml!r})
+    cams = list(conf.robots[0].cameras)
+    write_sim_run({out!r}, "demo", 0, "r1", cams, kind="reference", duration=600.0, workers=2,
+                  progress=lambda d, n: print(d, flush=True))
+"""
+
+
+def test_kill_9_while_rendering_the_clean_run_leaves_no_worker(tmp_path):
+    """The first start renders its clean run in spawned worker processes: they die with the parent."""
+    script = tmp_path / "render.py"
+    script.write_text(RENDER_SCRIPT.format(root=str(ROOT), toml=str(ROOT / "fleet.toml"),
+                                           out=str(tmp_path / "run.partial.mcap")))
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    pids: list[int] = []
+    try:
+        assert int(p.stdout.readline()) >= 0 and int(p.stdout.readline()) >= 1  # workers are rendering
+
+        def workers() -> list[int]:
+            out = []
+            for stat in Path("/proc").glob("[0-9]*/stat"):
+                with contextlib.suppress(OSError, IndexError, ValueError):
+                    f = stat.read_text().rsplit(")", 1)[1].split()
+                    if int(f[1]) == p.pid and "spawn_main" in (stat.parent / "cmdline").read_text():
+                        out.append(int(stat.parent.name))
+            return out
+
+        pids = workers()
+        assert len(pids) == 2, pids
+        p.kill()  # SIGKILL: no handler, no cleanup in the parent
+        p.wait(10)
+        wait_until(lambda: not any(alive(pid) for pid in pids), 10, "rendering workers to exit")
+    finally:  # a failing run leaves nothing behind either
+        p.kill()
+        p.wait(10)
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
 def test_a_busy_port_names_the_process_holding_it(tmp_path, write_fleet, capsys):
     from fleetwatch import cli
 
