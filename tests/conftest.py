@@ -55,6 +55,30 @@ def dead_endpoint() -> Iterator[str]:
         yield f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
+def alive(pid: int) -> bool:
+    """``pid`` is a running process (not gone, not a zombie), from /proc."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except (OSError, IndexError):
+        return False
+
+
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (children of children too), from /proc."""
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = [int(c) for c in (task / "children").read_text().split()]
+            except OSError:
+                continue
+            todo += [k for k in kids if k not in out]
+            out.update(kids)
+    return out
+
+
 def wait_until(pred: Callable[[], Any], timeout: float, what: str = "condition", poll: float = 0.02) -> Any:
     """Poll ``pred`` until it returns something true (returned) or ``timeout`` passes (AssertionError)."""
     end = time.monotonic() + timeout

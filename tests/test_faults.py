@@ -25,7 +25,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from conftest import open_router, wait_until
+from conftest import alive, descendants, open_router, wait_until
 
 from fleet import config, images, keys, messages
 from fleet.conf import ConfigError
@@ -396,13 +396,6 @@ if __name__ == "__main__":
 """
 
 
-def alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] not in ("Z", "X")
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-
-
 @contextlib.contextmanager
 def children(tmp_path: Path, n: int):
     script = tmp_path / "children.py"
@@ -461,16 +454,12 @@ def test_kill_9_while_rendering_the_clean_run_leaves_no_worker(tmp_path):
     try:
         assert int(p.stdout.readline()) >= 0 and int(p.stdout.readline()) >= 1  # workers are rendering
 
-        def workers() -> list[int]:
-            out = []
-            for stat in Path("/proc").glob("[0-9]*/stat"):
-                with contextlib.suppress(OSError, IndexError, ValueError):
-                    f = stat.read_text().rsplit(")", 1)[1].split()
-                    if int(f[1]) == p.pid and "spawn_main" in (stat.parent / "cmdline").read_text():
-                        out.append(int(stat.parent.name))
-            return out
+        def cmdline(pid: int) -> str:
+            with contextlib.suppress(OSError):
+                return Path(f"/proc/{pid}/cmdline").read_text()
+            return ""
 
-        pids = workers()
+        pids = [k for k in descendants(p.pid) if "spawn_main" in cmdline(k)]
         assert len(pids) == 2, pids
         p.kill()  # SIGKILL: no handler, no cleanup in the parent
         p.wait(10)

@@ -10,10 +10,11 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import wait_until
+from conftest import alive, descendants, wait_until
 
 
 @pytest.fixture
@@ -32,9 +33,11 @@ def up_config(tmp_path, write_fleet):
     return tmp_path / "fleet.toml"
 
 
-def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_config):
-    path = up_config
-    p = subprocess.Popen([sys.executable, "-m", "fleetwatch", "up", "--config", str(path)],
+def _start_up(config: Path, marker: Callable[[str], bool]) -> tuple[subprocess.Popen, list[str], threading.Event,
+                                                                threading.Thread]:
+    """``python -m fleetwatch up`` in its own session; its output lines collected by a thread, and an event
+    set at the first line ``marker`` accepts."""
+    p = subprocess.Popen([sys.executable, "-m", "fleetwatch", "up", "--config", str(config)],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines: list[str] = []
     seen = threading.Event()
@@ -42,11 +45,16 @@ def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_conf
     def read() -> None:
         for line in p.stdout:
             lines.append(line)
-            if "anomal" in line and "bbox=" in line:
+            if marker(line):
                 seen.set()
 
     t = threading.Thread(target=read, daemon=True)
     t.start()
+    return p, lines, seen, t
+
+
+def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_config):
+    p, lines, seen, t = _start_up(up_config, lambda line: "anomal" in line and "bbox=" in line)
     try:
         assert seen.wait(90), "no anomaly printed in 90 s:\n" + "".join(lines[-40:])
         p.send_signal(signal.SIGTERM)
@@ -74,53 +82,19 @@ def test_up_runs_the_fleet_prints_anomalies_and_stops_cleanly_on_sigterm(up_conf
     assert left == "", f"children left behind: {left}"
 
 
-def _descendants(pid: int) -> set[int]:
-    """Every process below ``pid`` (children of children too), from /proc."""
-    out: set[int] = set()
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        for task in Path(f"/proc/{p}/task").glob("*"):
-            try:
-                kids = [int(c) for c in (task / "children").read_text().split()]
-            except OSError:
-                continue
-            todo += [k for k in kids if k not in out]
-            out.update(kids)
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] not in ("Z", "X")
-    except OSError:
-        return False
-
-
 def test_kill_9_of_up_leaves_no_process_behind_and_a_new_up_can_start(up_config):
     """Issue 11: kill -9 of ``fleetwatch up`` left 4 orphans holding the monitor port; now its children die
     with it (parent-death signal + parent sentinel), and the port is free for the next ``up``."""
-    p = subprocess.Popen([sys.executable, "-m", "fleetwatch", "up", "--config", str(up_config)],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    lines: list[str] = []
-    up = threading.Event()
-
-    def read() -> None:
-        for line in p.stdout:
-            lines.append(line)
-            if line.startswith("robots:"):
-                up.set()
-
-    threading.Thread(target=read, daemon=True).start()
+    p, lines, up, _ = _start_up(up_config, lambda line: line.startswith("robots:"))
     kids: set[int] = set()
     try:
         assert up.wait(90), "the fleet did not come up:\n" + "".join(lines[-40:])
-        kids = _descendants(p.pid)
+        kids = descendants(p.pid)
         assert len(kids) >= 5, kids  # store, detector, monitor, 2 agents (+ multiprocessing's tracker)
         port = int(re.search(r"monitor: http://127\.0\.0\.1:(\d+)/", "".join(lines)).group(1))
         p.kill()  # SIGKILL: the parent runs no cleanup at all
         p.wait(10)
-        wait_until(lambda: not any(_alive(k) for k in kids), 30, "the children of a killed `up` to exit")
+        wait_until(lambda: not any(alive(k) for k in kids), 30, "the children of a killed `up` to exit")
         import socket
 
         with socket.socket() as s:  # the monitor's port is free again
