@@ -6,7 +6,7 @@ On reference/query pairs of the simulated pass ``bench_fleet.py`` replays (sim s
 query frame with its nearest clean-run keyframe by camera position), one torch thread, CPU time of this
 thread (``time.thread_time``), variants interleaved pair by pair:
 
-1. XFeat extraction and LighterGlue matching per backend setting: the default; bf16 off (fp32); LighterGlue's
+1. XFeat extraction and LighterGlue matching per backend setting: the default (fp32); bf16 "auto"; LighterGlue's
    early exit (``depth_confidence`` 0.95); no point pruning (``width_confidence`` -1); 512 keypoints; XFeat's
    mutual nearest neighbour (``matcher = "mnn"``). "matches" = median matches above Δ = 0.7.
 2. Extracting many keyframes (the store's first start): one at a time with two torch threads against two at
@@ -29,8 +29,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 VARIANTS: dict[str, dict] = {
-    "default (bf16 auto, LighterGlue, pruning 0.95)": {},
-    "bf16 off (fp32)": {"bf16": False},
+    "default (fp32, LighterGlue, pruning 0.95)": {},
+    "bf16 auto (bfloat16 where the CPU computes it)": {"bf16": "auto"},
     "early exit (depth_confidence 0.95)": {"depth_confidence": 0.95},
     "no pruning (width_confidence -1)": {"width_confidence": -1},
     "512 keypoints": {"max_keypoints": 512},
@@ -88,9 +88,12 @@ def main(argv: list[str] | None = None) -> int:
                 m = be.match(rf, qf)
                 mat[name].append((time.thread_time() - c) * 1e3)
                 nm[name].append(len(m.above(0.7)))
+    from detector.runtime import cpu_has_bf16
+
     be = backends[next(iter(VARIANTS))]
     print(f"`python benchmarks/bench_levers.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "
-          f"{len(pairs)} sim pairs 640×480 × {args.rounds} rounds, one thread, bf16 auto → {be.bf16} on this CPU, "
+          f"{len(pairs)} sim pairs 640×480 × {args.rounds} rounds, one thread, "
+          f"bf16 'auto' → {cpu_has_bf16()} on this CPU, "
           f"load average {os.getloadavg()[0]:.2f}\n")
     print("| variant | extract CPU ms (median) | match CPU ms (median) | matches above Δ 0.7 |\n|---|---|---|---|")
     for name in VARIANTS:

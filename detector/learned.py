@@ -320,8 +320,10 @@ class XFeatLighterGlue(_LightGlueBackend):
         "max_keypoints": 1024,  # XFeat top_k: the strongest keypoints kept
         "detection_threshold": 0.05,  # keypoint heatmap value a keypoint must exceed
         "resize": BACKENDS[name].input_size,  # longest side the network sees, in px (only shrinks); 0 = native size
-        "bf16": "auto",  # bfloat16 autocast: "auto" = where the CPU has AMX/AVX512-BF16 (2.3–2.5× faster there,
-        # 1.5× slower without) or the GPU supports it; true / false force it
+        # bfloat16 autocast: false, so every host computes the same matches, Δ and regions. "auto" (where the CPU
+        # has AMX / AVX512-BF16 or the GPU supports it) bought nothing per frame on the AMX host (extract 43 vs
+        # 58 ms, match 120 vs 109 ms, bench_levers.py) and moved the default's real-set results (BENCHMARKS.md)
+        "bf16": False,
         "device": "auto",  # "auto" (CUDA when torch sees a GPU) | "cpu" | "cuda" (detector.runtime)
         "threads": 0,  # torch intra-op threads (process-wide); 0 = torch's default
         "depth_confidence": -1,  # LightGlue early stopping; -1 disables (LighterGlue was tuned without)

@@ -5,6 +5,10 @@ on. bfloat16 autocast made XFeat + LighterGlue 2.3–2.5× faster on a Xeon with
 *slower* on one without (NOTES.md, "Hosts differ"), and robot CPUs (ARM, most NUCs) have neither. So
 ``bf16 = "auto"`` reads the CPU's instruction-set flags (``/proc/cpuinfo``) and ``device = "auto"`` takes
 CUDA when torch sees a GPU. Both answers are cached: they cannot change while the process runs.
+
+The default backend (XFeat + LighterGlue) sets ``bf16 = false``: on the AMX host bfloat16 saved nothing per
+frame there (faster extraction, slower matching), and it made the matches, the self-calibrated Δ and the
+regions depend on the host (BENCHMARKS.md, "fp32 on every host"). ALIKED and DISK keep ``"auto"``.
 """
 
 from __future__ import annotations
