@@ -46,7 +46,9 @@ def _reports(conf, query, workers: int, collect) -> dict[int, messages.AnomalyRe
         with bus.open_session(bus.client_of(conf.bus)) as client:
             col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
             time.sleep(0.3)
-            n = replay.replay(client, query, conf.site, rate=1.0)
+            # half speed (2.5 frames/s): the service keeps only each robot's newest frame, so on a loaded
+            # machine real time would drop different frames in the two runs and leave few to compare
+            n = replay.replay(client, query, conf.site, rate=0.5)
             assert n > 0
             last = -1
             while not col.wait_for(lambda items: len(items) >= 20, 3.0) and len(col.snapshot()) > last:
