@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from detector.evaluate import fmt, group_table
+from detector.evaluate import fmt, group_table, kind_line
 
 ROOT = Path(__file__).resolve().parent.parent
 # site:nuisance preset[:seed] — three sites, mild and hard nuisances (warehouse seed 2: seed 1 has no object
@@ -167,7 +167,7 @@ def breakdown(label: str, r: dict[str, Any]) -> str:
                        ("size label", "recall_by_size_label")):
         for k, v in m[key].items():
             lines.append(f"| {title}: {k} | {fmt(v['recall'])} | {v['n']} |")
-    lines += ["", *group_table(m)]
+    lines += ["", kind_line(m["kind_right"]), "", *group_table(m)]
     lines += ["", "| dataset | Δ | Δ source | DBSCAN eps px | F1 | frames | cannot compare |",
               "|---|---|---|---|---|---|---|"]
     for name, d in r["per_dataset"].items():

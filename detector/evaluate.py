@@ -280,12 +280,12 @@ def _gt_masks(gt: GroundTruth, size: tuple[int, int], problems: list[Problem]) -
 
 
 def _score(job: Job, gt: GroundTruth, size: tuple[int, int], boxes: list, polygons: list,
-           masks: list | None, compared: bool) -> FrameScore:
+           masks: list | None, compared: bool, kinds: list | None = None) -> FrameScore:
     tags = {k: str(v) for k, v in gt.attrs.items() if isinstance(v, (str, int, bool))}
     return score_frame(
         job.frame, boxes, [o.bbox for o in gt.objects], [o.kind for o in gt.objects],
         [o.size for o in gt.objects], image_size=size, pred_polygons=polygons, gt_masks=masks,
-        group=job.group, compared=compared, tags=tags,
+        group=job.group, compared=compared, tags=tags, pred_kinds=kinds or (),
     )
 
 
@@ -400,7 +400,8 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
         regions = list(report.regions) if report is not None and report.status == "ok" else []
         boxes = [r.bbox for r in regions]
         polys = [list(r.polygon) for r in regions]
-        s = _score(job, gt, size, boxes, polys, masks, compared=report is not None and report.status == "ok")
+        s = _score(job, gt, size, boxes, polys, masks, compared=report is not None and report.status == "ok",
+                   kinds=[r.kind for r in regions])
         scores.append(s)
         trivial.append(_score(job, gt, size, [(0, 0, size[0], size[1])], [], masks, compared=True))
         rec.update({
@@ -466,6 +467,14 @@ def _stats(v: Sequence[float]) -> dict[str, float]:
     a = np.asarray(v, float)
     return {"n": int(len(a)), "mean": float(a.mean()), "median": float(np.median(a)),
             "p95": float(np.percentile(a, 95)), "total": float(a.sum())}
+
+
+def kind_line(k: dict[str, Any]) -> str:
+    """One line for ``metrics.kind_right``: what the operator is told about the objects that were found."""
+    if not k["n"]:
+        return "Kind right: no paired GT object has an added / removed kind."
+    wrong = "; ".join(f"{w}: {n}" for w, n in k["wrong"].items()) or "none wrong"
+    return f"Kind right (added → `added`, removed → `missing`): {k['right']} of {k['n']} ({k['share']:.1%}); {wrong}."
 
 
 def delta_sweep(pipeline: Any, subset: list, grid: Sequence[float]) -> list[dict[str, float]]:
@@ -677,6 +686,7 @@ def render_report(r: dict[str, Any]) -> str:
                        ("size label", "recall_by_size_label")):
         for k, v in m[key].items():
             L.append(f"| {title}: {k} | {fmt(v['recall'])} | {v['n']} |")
+    L += ["", kind_line(m["kind_right"])]
     if m.get("by_group") or m.get("by_tag"):
         L += ["", "## By query run and by frame tag", "", *group_table(m)]
     L += ["", "## Frames that could not be compared", ""]

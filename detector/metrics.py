@@ -67,6 +67,11 @@ DEFINITIONS: dict[str, str] = {
         "must beat."
     ),
     "recall by kind": "Share of GT objects of each kind (added / removed / moved / unknown) that are paired.",
+    "kind right": (
+        "Of the paired GT objects whose kind is added or removed, the share whose region says the same: "
+        "`added` for an added object, `missing` for a removed one (what the monitor shows the operator). "
+        "Moved objects are left out (a move is both), and so are GT objects without a kind."
+    ),
     "recall by size": (
         "Share of GT objects paired, by GT box area: small < 32², medium < 96², large ≥ 96² pixels; and by "
         "the exporter's own size label where the GT gives one."
@@ -143,6 +148,7 @@ class FrameScore:
     gt_size_bins: list[str]
     gt_size_labels: list[str | None]
     gt_paired: list[bool]
+    pred_kinds: list[str] = field(default_factory=list)  # the regions' kinds (added / missing), when known
     pixel: tuple[int, int, int] | None = None  # (|P∩G|, |P|, |G|) where masks exist
     compared: bool = True  # False: cannot_compare — an empty prediction for P/R, never a correct frame
     tags: dict[str, str] = field(default_factory=dict)
@@ -184,8 +190,10 @@ def score_frame(
     group: str = "",
     compared: bool = True,
     tags: dict[str, str] | None = None,
+    pred_kinds: Sequence[str] = (),
 ) -> FrameScore:
-    """Score one frame. ``gt_masks`` (one per GT box, or ``None``) enables the pixel score when all exist."""
+    """Score one frame. ``gt_masks`` (one per GT box, or ``None``) enables the pixel score when all exist;
+    ``pred_kinds`` (one per predicted box) the "kind right" score."""
     pred = np.asarray(pred_boxes, dtype=np.float64).reshape(-1, 4)
     gt = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
     pairs = match_boxes(pred, gt)
@@ -206,7 +214,7 @@ def score_frame(
         frame=frame, group=group, n_pred=len(pred), n_gt=len(gt), tp=len(pairs), pairs=pairs,
         tolerant_tp=len(match_covering(pred, gt)), gt_kinds=kinds,
         gt_size_bins=[size_bin(float(a)) for a in _area(gt)], gt_size_labels=labels, gt_paired=paired,
-        pixel=pixel, compared=compared, tags=dict(tags or {}),
+        pred_kinds=list(pred_kinds), pixel=pixel, compared=compared, tags=dict(tags or {}),
     )
 
 
@@ -227,6 +235,28 @@ def _recall_by(scores: Sequence[FrameScore], attr: str) -> dict[str, dict[str, f
             tot[str(key)] += 1
             hit[str(key)] += int(ok)
     return {k: {"recall": hit[k] / tot[k], "n": tot[k]} for k in sorted(tot)}
+
+
+KIND_OF_REGION = {"added": "added", "removed": "missing"}  # GT kind → the region kind that says it
+
+
+def kind_right(scores: Sequence[FrameScore]) -> dict[str, Any]:
+    """``DEFINITIONS["kind right"]``: how often a found added / removed object is reported as such."""
+    n = right = 0
+    wrong: dict[str, int] = defaultdict(int)
+    for s in scores:
+        if len(s.pred_kinds) != s.n_pred:
+            continue
+        for p, g, _ in s.pairs:
+            want = KIND_OF_REGION.get(s.gt_kinds[g])
+            if want is None:
+                continue
+            n += 1
+            if s.pred_kinds[p] == want:
+                right += 1
+            else:
+                wrong[f"{s.gt_kinds[g]} reported {s.pred_kinds[p]}"] += 1
+    return {"share": right / n if n else None, "right": right, "n": n, "wrong": dict(sorted(wrong.items()))}
 
 
 def summarize(scores: Sequence[FrameScore], by_group: bool = True) -> dict[str, Any]:
@@ -265,6 +295,7 @@ def summarize(scores: Sequence[FrameScore], by_group: bool = True) -> dict[str, 
             "f1": 2 * inter / (p_area + g_area) if p_area + g_area else None,
         },
         "recall_by_kind": _recall_by(scores, "gt_kinds"),
+        "kind_right": kind_right(scores),
         "recall_by_size": _recall_by(scores, "gt_size_bins"),
         "recall_by_size_label": _recall_by(scores, "gt_size_labels"),
     }

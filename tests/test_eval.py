@@ -104,6 +104,8 @@ def test_evaluate_runs_mode_end_to_end(tmp_path: Path) -> None:
     assert r["cannot_compare"] == {"reference selection: no reference frame within 1.0 m and 30.0°": 1}
     assert m["change_free_frames"] >= 3 and m["frames_with_changes"] >= 4
     assert set(m["recall_by_kind"]) == {"added", "removed"}
+    # every found object has an added / removed kind here, so each is scored for the kind its region says
+    assert m["kind_right"]["n"] == m["object"]["tp"] > 0
     # the stand-in finds the pasted objects when (and only when) the right references are chosen
     assert m["object"]["recall"] >= 0.8 and m["object"]["precision"] >= 0.8
     assert m["pixel"]["frames"] == 12 and m["pixel"]["iou"] > 0.3
@@ -120,7 +122,7 @@ def test_evaluate_runs_mode_end_to_end(tmp_path: Path) -> None:
     report = (out / "report.md").read_text()
     for needle in ("trivial full-frame box", "## Definitions", "pairing", "no reference frame within",
                    "peak memory", "| diff |", "frames that could not be compared: 1**", "false regions / frame",
-                   "calibration pairs: ", "DBSCAN eps = "):
+                   "calibration pairs: ", "DBSCAN eps = ", "Kind right (added → `added`"):
         assert needle in report, needle
     assert json.loads((out / "metrics.json").read_text())["metrics"]["object"]["tp"] == m["object"]["tp"]
     assert len((out / "frames.jsonl").read_text().splitlines()) == 12

@@ -134,3 +134,11 @@ def test_pairing_maximises_the_number_of_pairs_first() -> None:
     # the largest total IoU is one pair (0.9); two pairs of 0.31 (total 0.62) are preferred
     iou = np.array([[0.9, 0.31], [0.31, 0.0]])
     assert sorted(one_to_one(iou, iou >= 0.3)) == [(0, 1), (1, 0)]
+
+
+def test_kind_right_counts_what_the_operator_is_told() -> None:
+    """An added object reported `missing` is a wrong kind; a moved one counts neither way."""
+    gt = [(10, 10, 60, 60), (100, 100, 160, 160), (200, 200, 260, 260)]
+    s = summarize([score_frame("f", gt, gt, ["added", "removed", "moved"], pred_kinds=["missing", "missing", "added"])])
+    assert s["kind_right"] == {"share": 0.5, "right": 1, "n": 2, "wrong": {"added reported missing": 1}}
+    assert summarize([score_frame("f", gt, gt, ["added", "removed", "moved"])])["kind_right"]["n"] == 0
