@@ -7,7 +7,7 @@ on. bfloat16 autocast made XFeat + LighterGlue 2.3–2.5× faster on a Xeon with
 CUDA when torch sees a GPU. Both answers are cached: they cannot change while the process runs.
 
 The default backend (XFeat + LighterGlue) sets ``bf16 = false``: on the AMX host bfloat16 saved nothing per
-frame there (faster extraction, slower matching), and it made the matches, the self-calibrated Δ and the
+frame (faster extraction, slower matching), and it made the matches, the self-calibrated Δ and the
 regions depend on the host (BENCHMARKS.md, "fp32 on every host"). ALIKED and DISK keep ``"auto"``.
 """
 

@@ -58,7 +58,7 @@ default_conf: dict[str, Any] = {
     "cache": True,  # cache features / calibration next to the run files
     "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
     "status_s": 5.0,  # StoreStats (recorder health) published this often
-    # reference dense maps kept in memory for the detectors (~0.6 MB each at 640×480 in bfloat16): computed
+    # reference dense maps kept in memory for the detectors (~1.2 MB each at 640×480 in fp32, half in bf16): computed
     # with the features (the same network pass), sent with a keyframe when a query asks (ReferenceQuery.dense)
     "dense_keep": 256,
     "prepare_threads": 0,  # keyframes extracted at once at the first start (one torch thread each); 0 = one per core
