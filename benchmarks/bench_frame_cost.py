@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     from detector.compare import confirm
     from detector.features import get_backend
     from detector.pipeline import Pipeline
+    from detector.service import default_conf as SERVICE_CONF
     from fleet import images, messages
     from fleet.geometry import interpolate
     from store.serve import ReferenceStore, load_run
@@ -83,14 +84,16 @@ def main(argv: list[str] | None = None) -> int:
         c0 = time.thread_time()
         qf = pipe.extract(img) if fast_path else be.extract(img)
 
-        def compare(kf: messages.Keyframe):
+        def compare(kf: messages.Keyframe):  # as FrameComparison.process: the report and its matched flags
             ref = images.decode(kf.jpeg, "jpeg")
-            return pipe.compare(ref, img, kf.features, qf, reply.delta, eps=reply.eps,
-                                ref_dense=kf.dense if fast_path else None)
+            rep, trace = pipe.compare_traced(ref, img, kf.features, qf, reply.delta, eps=reply.eps,
+                                             ref_dense=kf.dense if fast_path else None)
+            return rep, trace.query_matched
 
-        rep = compare(reply.candidates[0])
+        rep, _ = compare(reply.candidates[0])
         if rep.status == "ok" and rep.regions and len(reply.candidates) >= 2:
-            rep, _ = confirm(rep, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]), 0.1)
+            rep, _ = confirm(rep, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]),
+                             float(SERVICE_CONF["confirm_iou"]), qf.keypoints)
         return (time.thread_time() - c0) * 1e3, msgspec.structs.replace(rep, timings_ms={})
 
     cpu = {"slow": [np.inf] * len(jobs), "fast": [np.inf] * len(jobs), "sift": [np.inf] * len(jobs)}
