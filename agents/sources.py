@@ -249,11 +249,10 @@ class SimSource(Source):
 _RUN: Any = None  # the pass a rendering worker process renders frames of (set once by its initializer)
 
 
-def _init_render(run_bytes: bytes, parent_pid: int) -> None:
+def _init_render(run: Any, parent_pid: int) -> None:
     """A rendering worker: dies with the process that renders the pass (even a ``kill -9`` of it), and
     leaves Ctrl-C to it (the terminal's SIGINT reaches the whole group; the parent stops the pool)."""
     import os
-    import pickle
     import signal
 
     from fleet.lifecycle import set_parent_death_signal
@@ -263,7 +262,7 @@ def _init_render(run_bytes: bytes, parent_pid: int) -> None:
     if os.getppid() != parent_pid:  # it died before the signal was set
         os._exit(1)
     global _RUN
-    _RUN = pickle.loads(run_bytes)
+    _RUN = run
 
 
 def _render(i: int) -> Any:
@@ -277,13 +276,12 @@ def render_parallel(run: Any, workers: int, ahead: int = 4) -> Iterator[Any]:
     Spawned, not forked: the caller may hold a Zenoh session, whose threads a fork would copy mid-lock."""
     import multiprocessing as mp
     import os
-    import pickle
     from collections import deque
     from concurrent.futures import ProcessPoolExecutor
 
     _ = run.scene  # prepared once here, so each worker gets it with the pass
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_render,
-                             initargs=(pickle.dumps(run), os.getpid())) as pool:
+                             initargs=(run, os.getpid())) as pool:
         pending: deque = deque()
         nxt = 0
         try:
