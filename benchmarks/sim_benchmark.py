@@ -110,6 +110,7 @@ def worker(preset: str, backend: str | None, datasets: list[Path], out: Path, li
                    r["extract_ms"].get("total", 0.0), r["timings_ms"].get("compare_total", {}).get("n", 0)))
         per[ds.name] = {"delta": r["delta"], "delta_source": r["delta_source"], "f1": r["metrics"]["object"]["f1"],
                         "eps": (r.get("calibration") or {}).get("eps"),
+                        "method": (r.get("calibration") or {}).get("method_source", ""),
                         "frames": r["frames_scored"], "cannot_compare": r["cannot_compare"],
                         "problems": len(r["problems"])}
     n_cmp = sum(n for _, _, n in ms)
@@ -168,13 +169,13 @@ def breakdown(label: str, r: dict[str, Any]) -> str:
         for k, v in m[key].items():
             lines.append(f"| {title}: {k} | {fmt(v['recall'])} | {v['n']} |")
     lines += ["", kind_line(m["kind_right"]), "", *group_table(m)]
-    lines += ["", "| dataset | Δ | Δ source | DBSCAN eps px | F1 | frames | cannot compare |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "| dataset | Δ | Δ source | DBSCAN eps px | method (check on the clean run) | F1 | frames "
+              "| cannot compare |", "|---|---|---|---|---|---|---|---|"]
     for name, d in r["per_dataset"].items():
         cc = "; ".join(f"{k}: {n}" for k, n in d["cannot_compare"].items()) or "0"
         eps = "–" if d.get("eps") is None else f"{d['eps']:.2f}"
-        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {eps} | {fmt(d['f1'])} | {d['frames']} "
-                     f"| {cc} |")
+        lines.append(f"| {name} | {d['delta']:.2f} | {d['delta_source']} | {eps} | {d.get('method') or '–'} "
+                     f"| {fmt(d['f1'])} | {d['frames']} | {cc} |")
     return "\n".join(lines)
 
 

@@ -31,15 +31,27 @@ beside Δ and used for every frame of the camera. Recomputed per frame from the 
 points, the knee found more clusters — all false — on change-free simulated pairs (per pair: ORB 4.8 vs 0.0,
 XFeat + LighterGlue 8.2 vs 3.3, SIFT 2.3 vs 2.0; ``benchmarks/calibration_eps.py``).
 
+**Which comparison method** (``check_method``): the default preset's parallax method was built for real
+revisits and verifies every region against strict cues; the homography method (one plane, a thresholded
+photometric change map) finds far more where one plane and the colours explain the scene (the simulator:
+F1 0.540 against 0.307) and floods the operator where they do not (real rooms: 3.9 false alarms per
+change-free frame, 5 per TUM pair). Which case a camera is in shows on its clean run, which holds no change
+by construction: the homography method compares pairs of consecutive clean-run frames (``consecutive_pairs``)
+at the calibrated Δ, and every region it reports there is false. At most ``METHOD_MAX_FALSE`` per pair over
+at least ``METHOD_MIN_PAIRS`` compared pairs → this camera takes the homography method, else the preset's
+(BENCHMARKS.md "Which method, from the clean run"). Not Δ's pose-chosen pairs: a pure yaw is a homography
+whatever the scene, so it cannot show parallax. Consecutive frames are a wider baseline than a revisit of
+the same pose, so the check errs towards the parallax method.
+
 One ``match`` per pair at Δ = 0, thresholded for every Δ (the Matches contract): a sweep costs one
-matching pass per pair. The file format is ``Calibration`` (version 2; version-1 files, Δ only, are read).
+matching pass per pair. The file format is ``Calibration`` (version 3; versions 1 (Δ only) and 2 are read).
 """
 
 from __future__ import annotations
 
 import logging
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +86,7 @@ class Calibration(msgspec.Struct):
     delta: float  # Δ*, the threshold to use
     n_pairs: int  # usable pairs
     fallback: str = ""  # why Δ is the backend's default instead of the knee (empty when the knee was found)
-    version: int = 2  # 1: Δ only; 2: + the knee's search start, DBSCAN eps, the pairs used
+    version: int = 3  # 1: Δ only; 2: + the knee's search start, DBSCAN eps, the pairs used; 3: + the method
     knee_from: float = 0.0  # Δ where the knee search started (> 0 after a falling start, ``search_start``)
     pair_rule: str = ""  # how the pairs were chosen (e.g. "sideways/yaw by pose", "consecutive frames")
     pairs: list[str] = []  # the usable pairs (the curve's), "ref → query" names
@@ -83,9 +95,13 @@ class Calibration(msgspec.Struct):
     eps_per_image: list[float] = []  # the per-image k-distance knees eps averages
     eps_min_pts: int = 5  # k of the k-distance (DBSCAN minPts)
     eps_fallback: str = ""  # why eps is EPS_FALLBACK_PX (empty when calibrated)
+    method: str = ""  # comparison method for this camera from ``check_method`` ("" = the preset's own)
+    method_false: float | None = None  # false regions per clean pair of the homography method (None: not run)
+    method_pairs: int = 0  # clean pairs the homography method could compare
+    method_why: str = ""  # the check's outcome, in words
 
 
-CALIBRATION_VERSION = 2
+CALIBRATION_VERSION = 3
 
 
 def default_delta(backend: Backend | str) -> float:
@@ -199,6 +215,66 @@ def find_knee(deltas: Sequence[float], curve: Sequence[float]) -> float | None:
     return None if knee is None else float(np.round(knee, 3))
 
 
+# ------------------------------------------------------------------------------------ which method
+
+METHOD_MAX_FALSE = 0.5  # homography method's false regions per clean pair at most: issue 8's target for
+# change-free frames (≤ 0.5 false alarms each). Measured (BENCHMARKS.md): 0.08–0.42 on the simulator's three
+# sites, 3.67 on the real ObChange clean run, 4.50 on the TUM office frames i, i + 1
+METHOD_MIN_PAIRS = 3  # clean pairs it must have compared for the figure to mean anything
+
+
+class MethodCheck(msgspec.Struct, frozen=True):
+    """The outcome of ``check_method`` for one camera."""
+
+    method: str  # "homography" or "" (the preset's own)
+    false_per_pair: float | None  # regions per compared clean pair (all false); None when none compared
+    pairs: int  # clean pairs compared
+    why: str
+
+
+def check_method(compare: Callable[[Any, Any], Any], pairs: Iterable[tuple[Any, Any]],
+                 max_false: float = METHOD_MAX_FALSE, min_pairs: int = METHOD_MIN_PAIRS,
+                 workers: int = 1) -> MethodCheck:
+    """Run the homography method over clean pairs and choose it when it stays quiet (module docstring).
+
+    ``compare(a, b)`` compares pair member ``b`` with reference ``a`` by the homography method at the
+    camera's calibrated Δ and returns its ``Report``; a pair it cannot compare (no overlap) is not counted,
+    and one that raises is skipped with a log line (the calibration of Δ stands either way). ``workers`` > 1
+    compares that many pairs at once in threads (the store's first start: one torch thread per core)."""
+
+    def one(pair: tuple[Any, Any]) -> Any:
+        try:
+            return compare(*pair)
+        except Exception as e:  # noqa: BLE001 - a bad pair must not cost the camera its calibration
+            log.warning("method check: pair skipped: %s", e)
+            return None
+
+    if workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers, thread_name_prefix="method-check") as ex:
+            reports = list(ex.map(one, pairs))
+    else:
+        reports = [one(p) for p in pairs]
+    ok = [r for r in reports if getattr(r, "status", "") == "ok"]
+    n, regions = len(ok), sum(len(r.regions) for r in ok)
+    if n < min_pairs:
+        return MethodCheck("", None, n, f"the homography method compared {n} clean pair(s) (< {min_pairs}): "
+                                        "the preset's method")
+    rate = regions / n
+    if rate <= max_false:
+        return MethodCheck("homography", rate, n, f"the homography method reported {rate:.2f} false regions per "
+                                                  f"clean pair over {n} (≤ {max_false:g}): it is used")
+    return MethodCheck("", rate, n, f"the homography method reported {rate:.2f} false regions per clean pair over "
+                                    f"{n} (> {max_false:g}): the preset's method")
+
+
+def with_method(cal: Calibration, check: MethodCheck) -> Calibration:
+    """``cal`` with the outcome of ``check_method`` recorded."""
+    return msgspec.structs.replace(cal, method=check.method, method_false=check.false_per_pair,
+                                   method_pairs=check.pairs, method_why=check.why)
+
+
 # --------------------------------------------------------------------------------- shifted pairs by pose
 
 SIDEWAYS_RATIO = 2.0  # sideways pair: |t_x| ≥ this × the rest of the translation (camera frame)
@@ -281,13 +357,24 @@ def choose_pairs(poses: Sequence[Any], n: int, step: int = 1, usable: Sequence[b
         kinds = sorted({m.kind for m in chosen})
         return [(m.i, m.j) for m in chosen], f"pairs chosen by pose ({'/'.join(kinds)}: the paper's shifted pairs)"
     step = max(1, int(step))
-    cand = [(i, i + step) for i in range(len(poses) - step) if ok[i] and ok[i + step]
+    cand = consecutive_pairs(len(poses), n, step, ok, groups)
+    why = "no pose" if all(p is None for p in poses) else f"{len(chosen)} pose-chosen shifted pair(s)"
+    return cand, f"pairs of frames i, i+{step} of the clean run ({why}; real small-baseline pairs)"
+
+
+def consecutive_pairs(n_frames: int, n: int, step: int = 1, usable: Sequence[bool] | None = None,
+                      groups: Sequence[Any] | None = None) -> list[tuple[int, int]]:
+    """Up to ``n`` pairs of frames ``i, i + step`` spread over a run of ``n_frames`` (``usable``: frames that
+    have an image; ``groups``: pairs stay within one sequence). The method check's pairs (``check_method``),
+    and ``choose_pairs``' second rule."""
+    ok = list(usable) if usable is not None else [True] * n_frames
+    step = max(1, int(step))
+    cand = [(i, i + step) for i in range(n_frames - step) if ok[i] and ok[i + step]
             and (groups is None or groups[i] == groups[i + step])]
     if n > 0 and len(cand) > n:
         idx = np.unique(np.linspace(0, len(cand) - 1, n).round().astype(int))
         cand = [cand[k] for k in idx]
-    why = "no pose" if all(p is None for p in poses) else f"{len(chosen)} pose-chosen shifted pair(s)"
-    return cand, f"pairs of frames i, i+{step} of the clean run ({why}; real small-baseline pairs)"
+    return cand
 
 
 SHIFTS_PX = (4, 8, 16, 32)

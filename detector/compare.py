@@ -59,14 +59,15 @@ class PipelineLike(Protocol):
 
     def compare(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
                 query_feats: Features | None, delta: float, eps: float | None = None) -> Report:
-        """A pipeline whose ``wants_dense`` is true also takes ``ref_dense=`` (the store's dense map)."""
+        """A pipeline whose ``wants_dense`` is true also takes ``ref_dense=`` (the store's dense map); one
+        whose camera the store calibrated a method for takes ``method=`` (``ReferenceReply.method``)."""
         ...
 
     def compare_traced(self, ref_image: np.ndarray, query_image: np.ndarray, ref_feats: Features | None,
                        query_feats: Features | None, delta: float, eps: float | None = None
                        ) -> tuple[Report, Any]:
         """``compare`` and its trace (``query_matched``: the query keypoints statically matched; may be None);
-        ``ref_dense=`` as for ``compare``."""
+        ``ref_dense=`` and ``method=`` as for ``compare``."""
         ...
 
 
@@ -307,7 +308,9 @@ class FrameComparison:
             if ref is None:
                 return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
             rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
-            kw = {} if kf.dense is None else {"ref_dense": kf.dense}  # the store's dense map saves a pass
+            kw: dict[str, Any] = {} if kf.dense is None else {"ref_dense": kf.dense}  # the store's map saves a pass
+            if reply.method and self.conf.detector.method == "store":  # calibrated on the clean run
+                kw["method"] = reply.method  # (detector.calibrate.check_method)
             rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps, **kw)
             return rep, getattr(trace, "query_matched", None)
 

@@ -43,6 +43,7 @@ default_conf: dict[str, Any] = {
     "delta": None,  # None = self-calibrate; a number = use it (recorded as the Δ source)
     "calibration_pairs": 12,  # consecutive reference-frame pairs used for self-calibration
     "calibration_step": 1,  # frames between the two images of a calibration pair
+    "method_check": True,  # choose the camera's method on the calibration pairs (detector.calibrate.check_method)
     "limit": 0,  # score at most this many query frames (0 = all), spread evenly over the dataset
     "delta_grid": [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9],  # F1-vs-Δ plot
     "delta_subset": 24,  # frames re-compared over the Δ grid (0 = no plot)
@@ -185,14 +186,16 @@ def _spread(items: Sequence[Any], n: int) -> list[Any]:
 Source = tuple[Any, Callable[[], np.ndarray]]  # (cache key, image loader)
 
 
-def calibration_pairs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[tuple[Source, Source]], str, list[str]]:
+def calibration_pairs(ds: Dataset, conf: dict[str, Any], consecutive: bool = False
+                      ) -> tuple[list[tuple[Source, Source]], str, list[str]]:
     """Clean pairs for self-calibration, a sentence saying how they were chosen, and their names.
 
     Runs mode: the reference run's pairs by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose,
-    else frames i, i + step). Pairs mode: the reference images of consecutive pairs. Cache keys match the
-    jobs', so no image is extracted twice.
+    else frames i, i + step), or with ``consecutive`` frames i, i + step (the method check's pairs,
+    ``detector.calibrate.consecutive_pairs``). Pairs mode: the reference images of consecutive pairs. Cache
+    keys match the jobs', so no image is extracted twice.
     """
-    from detector.calibrate import choose_pairs
+    from detector.calibrate import choose_pairs, consecutive_pairs
 
     n, step = conf["calibration_pairs"], max(1, conf["calibration_step"])
     if ds.mode == "runs":
@@ -202,9 +205,14 @@ def calibration_pairs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[tuple[Sou
         def src(i: int) -> Source:
             return ("ref", i), lambda: ref.image(i)
 
-        poses = [None if i in ref.missing else ref.camera_pose(i, max_gap=conf["pose_max_gap"])
-                 for i in range(len(ref))]
-        chosen, rule = choose_pairs(poses, n, step, usable=[i not in ref.missing for i in range(len(ref))])
+        usable = [i not in ref.missing for i in range(len(ref))]
+        if consecutive:
+            chosen = consecutive_pairs(len(ref), n, step, usable)
+            rule = f"pairs of frames i, i+{step}"
+        else:
+            poses = [None if i in ref.missing else ref.camera_pose(i, max_gap=conf["pose_max_gap"])
+                     for i in range(len(ref))]
+            chosen, rule = choose_pairs(poses, n, step, usable=usable)
         pairs = [(src(i), src(j)) for i, j in chosen]
         names = [f"{ref.frames[i][1].name} → {ref.frames[j][1].name}" for i, j in chosen]
         return pairs, f"{len(pairs)} {rule} of the reference run {ref.name!r}", names
@@ -224,19 +232,21 @@ def calibration_pairs(ds: Dataset, conf: dict[str, Any]) -> tuple[list[tuple[Sou
 
 
 def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
-                   feats: Callable[[Any, Callable[[], np.ndarray]], Any]) -> dict[str, Any]:
-    """Δ and DBSCAN's eps from the clean reference images (never from ground truth).
+                   cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]]) -> dict[str, Any]:
+    """Δ, DBSCAN's eps and the comparison method from the clean reference images (never from ground truth).
 
-    A Δ given in ``conf`` is used as is (eps is still calibrated from the same pairs); a failed calibration
-    falls back to the backend's default Δ and the reference frame's k-distance knee for eps."""
-    from detector.calibrate import CalibrationError, calibrate
+    ``cached(key, load)`` → (image, features). A Δ given in ``conf`` is used as is (eps is still calibrated
+    from the same pairs); a failed calibration falls back to the backend's default Δ and the reference
+    frame's k-distance knee for eps. The method check (``detector.calibrate.check_method``) runs for a
+    pipeline whose method is ``parallax`` when ``conf["method_check"]`` is on, on the same pairs at that Δ."""
+    from detector.calibrate import CalibrationError, calibrate, check_method
 
     pairs, where, names = calibration_pairs(ds, conf)
 
     def gen():
         for a, b in pairs:
             try:
-                yield feats(*a), feats(*b)
+                yield cached(*a)[1], cached(*b)[1]
             except DatasetError as e:
                 log.warning("calibration pair skipped: %s", e)
 
@@ -259,10 +269,22 @@ def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
         delta, src = float(conf["delta"]), "given on the command line / config"
     eps_src = (f"mean of {len(cal.eps_per_image)} clean frames' k-distance knees (minPts {cal.eps_min_pts})"
                if not cal.eps_fallback else f"fallback {cal.eps:g} px: {cal.eps_fallback}")
-    return {"delta": delta, "source": src, "fallback": cal.fallback, "curve": cal.curve,
-            "band_min": cal.band_min, "band_max": cal.band_max, "deltas": cal.deltas, "n_pairs": cal.n_pairs,
-            "knee_from": cal.knee_from, "pairs": cal.pairs, "eps": cal.eps, "eps_source": eps_src,
-            "eps_per_image": cal.eps_per_image}
+    out = {"delta": delta, "source": src, "fallback": cal.fallback, "curve": cal.curve,
+           "band_min": cal.band_min, "band_max": cal.band_max, "deltas": cal.deltas, "n_pairs": cal.n_pairs,
+           "knee_from": cal.knee_from, "pairs": cal.pairs, "eps": cal.eps, "eps_source": eps_src,
+           "eps_per_image": cal.eps_per_image, "method": "",
+           "method_source": "not checked (method check off)" if not conf["method_check"] else
+           "not checked: only the parallax method (preset default) is switched"}
+    if conf["method_check"] and getattr(pipeline, "conf", {}).get("method") == "parallax":
+
+        def compare(a: Any, b: Any) -> Any:
+            (ia, fa), (ib, fb) = cached(*a), cached(*b)
+            return pipeline.compare(ia, ib, ref_feats=fa, query_feats=fb, delta=delta, method="homography")
+
+        chk = check_method(compare, calibration_pairs(ds, conf, consecutive=True)[0])
+        out.update(method=chk.method, method_false=chk.false_per_pair, method_pairs=chk.pairs,
+                   method_source=chk.why)
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ scoring
@@ -290,8 +312,8 @@ def _score(job: Job, gt: GroundTruth, size: tuple[int, int], boxes: list, polygo
 
 
 def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: Any, delta: float,
-             cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]], iou: float
-             ) -> tuple[Any, str]:
+             cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]], iou: float,
+             mkw: dict[str, Any]) -> tuple[Any, str]:
     """The detector service's multi-reference confirmation (``detector.compare.confirm``) over the frame's
     other references by pose."""
     from detector.compare import confirm
@@ -301,7 +323,7 @@ def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: A
             img, feats = cached(key, load)
         except DatasetError:
             return None
-        rep, trace = pipeline.compare_traced(img, query, ref_feats=feats, query_feats=q_feats, delta=delta)
+        rep, trace = pipeline.compare_traced(img, query, ref_feats=feats, query_feats=q_feats, delta=delta, **mkw)
         return rep, getattr(trace, "query_matched", None)
 
     return confirm(report, ((str(k[1]), lambda k=k, ld=ld: against(k, ld)) for k, ld in job.others), iou,
@@ -346,8 +368,9 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
             return img, timed_extract(img)
         return cache.get(key, make)
 
-    cal = self_calibrate(pipeline, ds, conf, lambda key, load: cached(key, load)[1])
+    cal = self_calibrate(pipeline, ds, conf, cached)
     delta = float(cal["delta"])
+    mkw = {"method": cal["method"]} if cal.get("method") else {}  # the camera's method (check_method)
     pconf = getattr(pipeline, "conf", None)
     if isinstance(pconf, dict) and "eps" in pconf:
         if pconf["eps"] is not None and (conf["pipeline"] or {}).get("eps") is not None:
@@ -385,10 +408,10 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
                 continue
             t = time.perf_counter()
             q_feats = timed_extract(query)
-            report = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=delta)
+            report = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=delta, **mkw)
             if conf["confirm"] and report.status == "ok" and report.regions and job.others:
                 report, rec["confirmed_by"] = _confirm(pipeline, report, job, query, q_feats, delta, cached,
-                                                       float(conf["confirm_iou"]))
+                                                       float(conf["confirm_iou"]), mkw)
             timings["compare_total"].append((time.perf_counter() - t) * 1e3)
             for k, v in (report.timings_ms or {}).items():
                 timings[k].append(float(v))
@@ -440,13 +463,13 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        sweep = delta_sweep(pipeline, subset, conf["delta_grid"]) if subset else []
+        sweep = delta_sweep(pipeline, subset, conf["delta_grid"], mkw) if subset else []
         result["delta_sweep"] = sweep
         with open(out / "frames.jsonl", "w") as f:
             for r in records:
                 f.write(json.dumps(r) + "\n")
         _plots(out, result, sweep, delta)
-        result["panels"] = _panels(out, jobs, records, conf["panels"], pipeline, delta)
+        result["panels"] = _panels(out, jobs, records, conf["panels"], pipeline, delta, mkw)
         public = {k: v for k, v in result.items() if not k.startswith("_")}
         (out / "metrics.json").write_text(json.dumps(public, indent=2, default=str))
         (out / "report.md").write_text(render_report(result))
@@ -477,13 +500,16 @@ def kind_line(k: dict[str, Any]) -> str:
     return f"Kind right (added → `added`, removed → `missing`): {k['right']} of {k['n']} ({k['share']:.1%}); {wrong}."
 
 
-def delta_sweep(pipeline: Any, subset: list, grid: Sequence[float]) -> list[dict[str, float]]:
-    """Object-level F1 on ``subset`` for each Δ (features reused; only the comparison is re-run)."""
+def delta_sweep(pipeline: Any, subset: list, grid: Sequence[float], mkw: dict[str, Any] | None = None
+                ) -> list[dict[str, float]]:
+    """Object-level F1 on ``subset`` for each Δ (features reused; only the comparison is re-run) by the
+    camera's method (``mkw``: the ``method`` argument, when calibrated)."""
     rows = []
     for d in grid:
         scores = []
         for job, gt, size, ref_feats, q_feats, ref_img, query in subset:
-            rep = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=float(d))
+            rep = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=float(d),
+                                   **(mkw or {}))
             regions = list(rep.regions) if rep.status == "ok" else []
             scores.append(_score(job, gt, size, [r.bbox for r in regions], [], None, rep.status == "ok"))
         s = summarize(scores, by_group=False)
@@ -554,7 +580,7 @@ def draw_panel(ref: np.ndarray | None, query: np.ndarray, gt_boxes: Sequence, pr
 
 
 def _panels(out: Path, jobs: list[Job], records: list[dict[str, Any]], n: int, pipeline: Any,
-            delta: float) -> list[str]:
+            delta: float, mkw: dict[str, Any] | None = None) -> list[str]:
     """Panels of the ``n`` worst frames (most FP + FN): reference | query with GT and predictions.
 
     Where the pipeline can trace a comparison (``compare_traced``) and ``detector.panel`` exists, each
@@ -589,7 +615,7 @@ def _panels(out: Path, jobs: list[Job], records: list[dict[str, Any]], n: int, p
         names.append(f"{stem}.png")
         if save_panel is not None and ref is not None and hasattr(pipeline, "compare_traced"):
             try:
-                report, trace = pipeline.compare_traced(ref, query, delta=delta)
+                report, trace = pipeline.compare_traced(ref, query, delta=delta, **(mkw or {}))
                 save_panel(out / f"{stem}_steps.png", ref, query, report, trace)
                 names.append(f"{stem}_steps.png")
             except Exception as e:  # a diagnostic picture must not sink the evaluation
@@ -630,6 +656,9 @@ def _calibration_lines(cal: dict[str, Any]) -> list[str]:
         out.append(f"- DBSCAN eps = {cal['eps']:.2f} px for every frame — {cal.get('eps_source', '')}")
     elif cal.get("eps_source"):
         out.append(f"- DBSCAN eps: {cal['eps_source']}")
+    if cal.get("method_source"):
+        name = cal.get("method") or "the preset's own"
+        out.append(f"- method: **{name}** — {cal['method_source']}")
     return out
 
 
@@ -751,6 +780,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0,
                         help="torch / OpenCV threads (0 = library default; 1 is fastest on a busy machine)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-method-check", action="store_true",
+                        help="always the preset's method (no per-camera choice on the reference run)")
 
 
 def paper_settings(backend: str | None, preset: str, weights: str | None, maskrcnn_weights: str | None,
@@ -785,7 +816,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     conf = {"preset": args.preset, "backend": backend, "limit": args.limit, "pipeline": pconf or None,
             "max_distance": args.max_distance, "max_angle_deg": args.max_angle, "delta": args.delta,
-            "progress": not args.no_progress, "delta_subset": args.sweep, "panels": args.panels}
+            "progress": not args.no_progress, "delta_subset": args.sweep, "panels": args.panels,
+            "method_check": not args.no_method_check}
     out = Path(args.out) if args.out else Path(args.dataset) / f"eval-{args.preset}"
     if args.threads > 0:
         import cv2

@@ -22,6 +22,14 @@ Three methods (``conf["method"]``, chosen by the presets):
 - ``paper`` (preset ``paper``): the paper's method — bbox overlap, the instance rule on segments, DBSCAN of
   the leftover unmatched points; no geometric or photometric check (``detector.homography`` too).
 
+**Per camera, from the clean run.** The parallax method's cues were set on real revisits; where one plane
+and the colours explain the scene (the simulator's sites) the homography method finds far more. Which case
+a camera is in is measured on its own clean run at calibration time, beside Δ
+(``detector.calibrate.check_method``): where the homography method reports at most 0.5 regions per pair of
+consecutive clean frames (all false: nothing changed), that camera's frames are compared by it
+(``compare(..., method="homography")``, passed by the store's reply and by ``fleetwatch eval``); elsewhere
+by the preset's method. The ``paper`` preset is never switched.
+
 What was measured for each choice, and the history of the numbers, is in BENCHMARKS.md (scripts:
 ``benchmarks/real_benchmark.py`` for real revisits and change-free real pairs with parallax,
 ``benchmarks/sim_benchmark.py`` for the simulator).
@@ -333,7 +341,8 @@ class Pipeline:
         if c["method"] == "parallax":
             return (f"{be} keypoints; parallax-tolerant registration (H + per-cell match hypotheses, k "
                     f"{c['registration']['k']}); photometric + descriptor + keypoint evidence; verified watershed "
-                    f"regions; the homography method where ≥ {c['planar_share']:.0%} of static matches follow H")
+                    f"regions; the homography method where ≥ {c['planar_share']:.0%} of static matches follow H, "
+                    "and for a camera whose clean run it passes quietly (detector.calibrate.check_method)")
         if self.preset != "paper":
             return (f"{be} keypoints; {c['overlap']} overlap; segmenter {seg or 'none'}; photometric check "
                     f"{'on' if c['photometric']['enabled'] else 'off'}")
@@ -381,19 +390,26 @@ class Pipeline:
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                 query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
-                ref_dense: DenseFeatures | None = None) -> Report:
+                ref_dense: DenseFeatures | None = None, method: str | None = None) -> Report:
         """Compare ``query_image`` with ``ref_image`` (BGR/grey arrays or paths); see the module docstring.
 
         ``delta`` / ``eps``: the camera's calibrated Δ and DBSCAN eps (the store's); None = the configured ones.
         ``ref_dense``: the reference's raw dense map from the store (``extract_with_dense``), used as the
-        reference's map instead of running the network on it (the same map)."""
-        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense)[0]
+        reference's map instead of running the network on it (the same map).
+        ``method``: the camera's calibrated method (``detector.calibrate.check_method``): "homography" runs
+        the homography method when this pipeline's method is ``parallax``; None / "" = the configured one.
+        The ``paper`` method is never switched (it stays the paper's)."""
+        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense, method)[0]
 
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                        query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
-                       ref_dense: DenseFeatures | None = None) -> tuple[Report, Trace]:
+                       ref_dense: DenseFeatures | None = None, method: str | None = None) -> tuple[Report, Trace]:
         """``compare`` plus the intermediate results (for the panel)."""
         c = self.conf
+        if method not in (None, "", "homography", "parallax"):
+            raise ConfigError(f"pipeline: method override must be 'homography', 'parallax' or empty, got {method!r}")
+        if method and c["method"] == "parallax" and method != c["method"]:
+            c = {**c, "method": method}
         trace = Trace()
         t_all = time.perf_counter()
         timings: dict[str, float] = {}
@@ -458,7 +474,7 @@ class Pipeline:
 
         t_cmp = time.perf_counter()
         report = self._compare_matched(ref, query, ref_feats, query_feats, matches, fields, timings, trace,
-                                       all_matches, eps)
+                                       all_matches, eps, c)
         timings["compare"] = (time.perf_counter() - t_cmp) * 1e3
         timings["total"] = (time.perf_counter() - t_all) * 1e3
         report.timings_ms = timings
@@ -468,10 +484,11 @@ class Pipeline:
 
     def _compare_matched(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features,
                          matches: Matches, fields: dict[str, Any], timings: dict[str, float],
-                         trace: Trace, all_matches: Matches | None = None, eps: float | None = None) -> Report:
+                         trace: Trace, all_matches: Matches | None = None, eps: float | None = None,
+                         conf: dict[str, Any] | None = None) -> Report:
         from detector.overlap import compute_overlap
 
-        c = self.conf
+        c = self.conf if conf is None else conf
         qw, qh = qf.image_size
         t = time.perf_counter()
         kw = {"model": c["model"], "threshold": float(c["ransac_px"])} if c["overlap"] == "geometric" else {}

@@ -44,8 +44,10 @@ the background between them joins into frame-sized components, and cutting them 
    thresholds are absolute and were chosen on real imagery; on the simulator and on generated pairs the
    same cues sit elsewhere (the descriptor evidence of true proposals is much lower in the simulated
    office than in the warehouse), which is why planar scenes take the homography method
-   (``planar_share``) and why the default scores lower on the simulator (BENCHMARKS.md). Calibrating
-   these thresholds per camera from the clean run's own change-free pairs, as Δ is, is the next step.
+   (``planar_share``) and why this method scores lower on the simulator (BENCHMARKS.md); a camera whose
+   clean run the homography method passes quietly is compared by that method instead
+   (``detector.calibrate.check_method``), which is what the simulator's sites get. Calibrating these
+   thresholds per camera from the clean run's own change-free pairs, as Δ is, remains open.
 3. **One region per object** (``suppress``): a proposal overlapping a more changed one by more than
    ``nms_overlap`` of the smaller box goes.
 """

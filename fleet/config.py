@@ -89,6 +89,10 @@ class DetectorConf(msgspec.Struct, forbid_unknown_fields=True):
     preset: str = "default"
     pipeline: dict[str, Any] = {}
     delta: Literal["store", "config"] | float = "store"  # Δ source: store calibration, camera file, or a value
+    # comparison method per camera: "store" = the one the store calibrated on the clean run (the homography
+    # method where it stays quiet there, else the preset's; detector.calibrate.check_method); "preset" = always
+    # the preset's
+    method: Literal["store", "preset"] = "store"
     max_distance: float = 1.0  # reference selection limits (the paper's d and o)
     max_angle_deg: float = 30.0
     robots: list[str] = []  # robots served; empty = share all robots with the other detectors

@@ -161,6 +161,7 @@ class ReferenceReply(msgspec.Struct, tag="refreply"):
     candidates: list[Keyframe]
     delta: float | None = None  # the store's calibrated Δ for this camera and backend
     eps: float | None = None  # the store's calibrated DBSCAN eps (px) for this camera and backend (paper method)
+    method: str = ""  # the camera's calibrated comparison method ("homography" | "" = the preset's own)
     reason: str = ""  # why no candidate: empty store, nothing within limits...
     schema: int = SCHEMA_VERSION
 

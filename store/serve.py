@@ -54,6 +54,10 @@ default_conf: dict[str, Any] = {
     "workers": 4,  # threads answering queries (feature extraction releases the GIL in OpenCV / torch)
     "calibration_pairs": 16,  # clean-run pairs per camera used to self-calibrate Δ and eps
     "calibration_stride": 1,  # frames between the two members of a calibration pair
+    # choose each camera's comparison method on consecutive clean-run keyframes (detector.calibrate.check_method):
+    # the homography method where it reports (almost) nothing on the clean run, else the preset's
+    "method_check": True,
+    "method_pairs": 12,  # pairs it compares (~0.4 s each at 640×480 on one core of this 2-core host)
     "max_pose_gap_s": 1.0,  # no keyframe where the bracketing poses are further apart than this
     "cache": True,  # cache features / calibration next to the run files
     "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
@@ -405,8 +409,11 @@ class ReferenceStore:
         cal = calibrate(st.pipeline.backend, list(zip(feats[0::2], feats[1::2], strict=True)), camera=camera,
                         pair_names=[f"{a.keyframe_id} → {b.keyframe_id}" for a, b in pairs], pair_rule=rule,
                         min_pts=int(getattr(st.pipeline, "conf", {}).get("min_pts", 5)))
-        log.info("camera %s, backend %s: Δ = %.3f, DBSCAN eps = %.1f px from %d clean pairs (%s; %.1f s)", camera,
-                 name, cal.delta, cal.eps or 0.0, len(pairs), rule, time.perf_counter() - t0)
+        if self.serve_conf["method_check"] and getattr(st.pipeline, "conf", {}).get("method") == "parallax":
+            cal = self._check_method(name, cal, frames)
+        log.info("camera %s, backend %s: Δ = %.3f, DBSCAN eps = %.1f px, method %s from %d clean pairs (%s; %.1f s)",
+                 camera, name, cal.delta, cal.eps or 0.0, cal.method or "of the preset", len(pairs), rule,
+                 time.perf_counter() - t0)
         with st.lock:
             st.calibration[camera] = cal
             all_cal = dict(st.calibration)
@@ -416,6 +423,27 @@ class ReferenceStore:
             except OSError as e:
                 log.warning("cannot write calibration cache %s: %s", cpath, e)
         return cal
+
+    def _check_method(self, name: str, cal: Any, frames: list[RefFrame]) -> Any:
+        """``cal`` with the camera's method chosen on consecutive clean-run keyframes of one robot
+        (``detector.calibrate.check_method``: the homography method where it stays quiet, else the preset's)."""
+        from detector.calibrate import check_method, consecutive_pairs, with_method
+
+        st = self.backend(name)
+        stride = max(1, int(self.serve_conf["calibration_stride"]))
+        chosen = [(frames[i], frames[j]) for i, j in consecutive_pairs(
+            len(frames), int(self.serve_conf["method_pairs"]), stride, groups=[f.robot_id for f in frames])
+            if frames[j].stamp > frames[i].stamp]
+
+        def compare(a: RefFrame, b: RefFrame) -> Any:
+            fa, fb = self.features(name, [a, b])
+            ia, ib = (images.decode(x.jpeg, "jpeg") for x in (a, b))
+            return st.pipeline.compare(ia, ib, fa, fb, delta=cal.delta, eps=cal.eps, method="homography")
+
+        threads = int(self.serve_conf["prepare_threads"]) or _usable_cores()  # as the first start's extraction
+        chk = check_method(compare, chosen, workers=max(1, min(threads, len(chosen))))
+        log.info("camera %s: %s", cal.camera, chk.why)
+        return with_method(cal, chk)
 
     def _calibration_pairs(self, frames: list[RefFrame]) -> tuple[list[tuple[RefFrame, RefFrame]], str]:
         """Clean pairs of one camera by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose, else
@@ -479,9 +507,9 @@ class ReferenceStore:
                     fut.cancel()
                 self.save_cache()
         for i, cam in enumerate(self.by_camera):
-            tell(f"self-calibrating Δ and eps ({name})", i, len(self.by_camera))
+            tell(f"self-calibrating Δ, eps and the method ({name})", i, len(self.by_camera))
             self.calibration(cam, name)
-            tell(f"self-calibrating Δ and eps ({name})", i + 1, len(self.by_camera))
+            tell(f"self-calibrating Δ, eps and the method ({name})", i + 1, len(self.by_camera))
         log.info("backend %s ready for %d keyframes in %.1f s", name, len(self), time.perf_counter() - t0)
         return True
 
@@ -507,11 +535,13 @@ class ReferenceStore:
         chosen = [frames[c.index] for c in cands]
         feats: list[Any] = [None] * len(chosen)
         delta = eps = None
+        method = ""
         if q.backend:
             feats = self.features(q.backend, chosen)
             cal = self.calibration(q.camera, q.backend)
             delta = None if cal is None else float(cal.delta)
             eps = None if cal is None or cal.eps is None else float(cal.eps)
+            method = "" if cal is None else cal.method
             self.save_cache(min_interval_s=30.0)  # lazily extracted features: persisted now and then, and at exit
         dense: list[Any] = [None] * len(chosen)
         n_dense = min(max(0, int(getattr(q, "dense", 0))), len(chosen))
@@ -519,7 +549,7 @@ class ReferenceStore:
             dense[:n_dense] = self.dense_maps(q.backend, chosen[:n_dense])
         kfs = [Keyframe(f.keyframe_id, f.camera, f.stamp, f.camera_pose, c.distance, c.angle_deg, f.jpeg, ft, dm)
                for f, c, ft, dm in zip(chosen, cands, feats, dense, strict=True)]
-        return ReferenceReply(kfs, delta=delta, eps=eps)
+        return ReferenceReply(kfs, delta=delta, eps=eps, method=method)
 
     def calibrations(self, name: str, camera: str | None = None) -> dict[str, Any]:
         cams = [camera] if camera else sorted(self.by_camera)

@@ -299,6 +299,50 @@ class DiffPipeline:
         return self.compare(ref_img, query_img, ref_feats, query_feats, delta, eps), None  # no keypoint trace
 
 
+class MethodPipeline(DiffPipeline):
+    """``DiffPipeline`` as a parallax-method pipeline, for the per-camera method check
+    (``detector.calibrate.check_method``). ``clean_regions`` set: every ``method="homography"`` comparison
+    reports that many (false) regions — the store's view of its clean pairs. Unset: it detects as
+    ``DiffPipeline`` does and a region the homography method found scores 0.5 (0.9 otherwise), so a patrol
+    report shows which method ran. ``methods`` records what each call asked for."""
+
+    conf = {"method": "parallax", "min_pts": 5}
+
+    def __init__(self, clean_regions: int | None = None) -> None:
+        super().__init__()
+        self.clean_regions = clean_regions
+        self.methods: list[str | None] = []
+
+    def compare(self, ref_img: Any, query_img: Any, ref_feats: Any, query_feats: Any, delta: float,
+                eps: float | None = None, method: str | None = None) -> Any:
+        import msgspec
+
+        from fleet.report import Region
+
+        self.methods.append(method)
+        rep = super().compare(ref_img, query_img, ref_feats, query_feats, delta, eps)
+        if method != "homography":
+            return rep
+        if self.clean_regions is not None:
+            box = Region(kind="added", source="change", bbox=(0, 0, 20, 20), score=0.5)
+            return msgspec.structs.replace(rep, regions=[box] * self.clean_regions)
+        return msgspec.structs.replace(rep, regions=[msgspec.structs.replace(r, score=0.5) for r in rep.regions])
+
+    def compare_traced(self, ref_img: Any, query_img: Any, ref_feats: Any, query_feats: Any, delta: float,
+                       eps: float | None = None, method: str | None = None) -> Any:
+        return self.compare(ref_img, query_img, ref_feats, query_feats, delta, eps, method), None
+
+
+def quiet_method_pipeline(backend: str | None = None) -> MethodPipeline:
+    """A store's pipeline whose homography method is silent on the clean run (picklable factory)."""
+    return MethodPipeline(clean_regions=0)
+
+
+def method_pipeline(backend: str | None = None) -> MethodPipeline:
+    """A detector's pipeline that marks the homography method's regions (picklable factory)."""
+    return MethodPipeline()
+
+
 def diff_pipeline(backend: str | None = None) -> DiffPipeline:
     """Picklable factory (spawn children import this module by name)."""
     return DiffPipeline()

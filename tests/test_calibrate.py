@@ -11,8 +11,11 @@ import pytest
 
 from detector.calibrate import (
     DELTAS,
+    METHOD_MAX_FALSE,
     CalibrationError,
+    MethodCheck,
     calibrate,
+    check_method,
     curve_shape,
     dbscan_eps,
     find_knee,
@@ -21,6 +24,7 @@ from detector.calibrate import (
     save_calibration,
     search_start,
     synthetic_shift,
+    with_method,
 )
 from detector.features import get_backend
 from detector.synth import shifted_sequence
@@ -231,18 +235,24 @@ def test_calibrated_eps_gives_no_cluster_on_a_change_free_sim_pair():
     assert len(set(_dbscan(unmatched, per_frame, 5)) - {-1}) >= 1
 
 
-def test_calibration_file_version_2_and_old_files(sift, frames, tmp_path):
+def test_calibration_file_version_3_and_old_files(sift, frames, tmp_path):
     cal = calibrate(sift, list(zip(frames[:-1], frames[1:], strict=True)), camera="front",
                     pair_names=["a → b"] * 4, pair_rule="consecutive frames")
-    assert cal.version == 2 and cal.eps is not None and cal.pairs == ["a → b"] * 4
+    assert cal.version == 3 and cal.eps is not None and cal.pairs == ["a → b"] * 4
+    assert cal.method == "" and cal.method_false is None  # the method check is the caller's (it needs a pipeline)
+    checked = with_method(cal, MethodCheck("homography", 0.25, 4, "quiet"))
+    path = tmp_path / "v3.json"
+    save_calibration(checked, path)
+    assert load_calibration(path).method == "homography" and load_calibration(path).method_pairs == 4
     path = tmp_path / "v1.json"
     old = json.loads(msgspec_json(cal))
-    for k in ("knee_from", "pair_rule", "pairs", "eps", "eps_per_image", "eps_min_pts", "eps_fallback"):
+    for k in ("knee_from", "pair_rule", "pairs", "eps", "eps_per_image", "eps_min_pts", "eps_fallback", "method",
+              "method_false", "method_pairs", "method_why"):
         old.pop(k)
     old["version"] = 1
     path.write_text(json.dumps(old))
     v1 = load_calibration(path)
-    assert v1.version == 1 and v1.delta == cal.delta and v1.eps is None and v1.pairs == []
+    assert v1.version == 1 and v1.delta == cal.delta and v1.eps is None and v1.pairs == [] and v1.method == ""
     old["version"] = 7
     path.write_text(json.dumps(old))
     with pytest.raises(CalibrationError, match="version 7 is not one this fleetwatch reads"):
@@ -307,3 +317,40 @@ def test_cli_calibrate_a_clean_run_chooses_pairs_by_pose(tmp_path, capsys):
     assert "pairs (pairs chosen by pose (sideways" in printed
     cal = load_calibration(out)
     assert len(cal.pairs) == 4 and "sideways" in cal.pair_rule
+
+
+def _report(n_regions: int, status: str = "ok"):
+    from fleet.report import Region, Report
+
+    return Report(status, regions=[Region(kind="added", source="change", bbox=(0, 0, 8, 8), score=1.0)] * n_regions)
+
+
+def test_method_check_takes_the_homography_method_only_where_it_is_quiet_on_the_clean_run():
+    pairs = [(i, i + 1) for i in range(6)]
+
+    def quiet(a, b):  # one false region over six clean pairs
+        return _report(1 if a == 2 else 0)
+
+    chk = check_method(quiet, pairs)
+    assert chk.method == "homography" and chk.pairs == 6 and chk.false_per_pair == pytest.approx(1 / 6)
+    assert "used" in chk.why
+    # a real room: the homography method flags depth edges and lighting on every clean pair
+    chk = check_method(lambda a, b: _report(4), pairs)
+    assert chk.method == "" and chk.false_per_pair == 4.0 and "preset's method" in chk.why
+    # the bound (issue 8's ≤ 0.5 false alarms per change-free frame) is inclusive and configurable
+    assert METHOD_MAX_FALSE == 0.5
+    assert check_method(lambda a, b: _report(a % 2), pairs).method == "homography"  # 3 over 6 pairs: 0.5
+    assert check_method(lambda a, b: _report(1), pairs).method == ""
+    assert check_method(lambda a, b: _report(1), pairs, max_false=1.0).method == "homography"
+
+    # pairs it cannot compare (no overlap) or that fail do not count; too few left → the preset's method
+    def sparse(a, b):
+        if a == 0:
+            raise RuntimeError("undecodable keyframe")
+        return _report(0, "ok" if a in (1, 2) else "cannot_compare")
+
+    chk = check_method(sparse, pairs)
+    assert chk.method == "" and chk.pairs == 2 and chk.false_per_pair is None and "compared 2" in chk.why
+    # several pairs at once (the store's first start) count the same
+    assert check_method(sparse, pairs, workers=3) == chk
+    assert check_method(quiet, pairs, workers=2) == check_method(quiet, pairs)

@@ -132,6 +132,53 @@ def test_evaluate_runs_mode_end_to_end(tmp_path: Path) -> None:
     assert all((out / p).is_file() for p in r["panels"])
 
 
+class MethodDetector(DiffDetector):
+    """The stand-in as a parallax-method pipeline: it records the ``method`` of every comparison, and its
+    "homography method" adds ``loud`` false regions to every report (a room it cannot register)."""
+
+    conf = {"method": "parallax"}
+
+    def __init__(self, loud: int) -> None:
+        super().__init__()
+        self.loud = loud
+        self.methods: list[str | None] = []
+
+    def compare(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, method=None) -> Report:
+        self.methods.append(method)
+        rep = super().compare(ref_image, query_image, ref_feats, query_feats, delta)
+        if method == "homography" and self.loud and rep.status == "ok":
+            extra = Region(kind="added", source="change", bbox=(0, 0, 10, 10), score=1.0)
+            rep = Report(status="ok", regions=list(rep.regions) + [extra] * self.loud, delta=rep.delta,
+                         backend=rep.backend, image_size=rep.image_size)
+        return rep
+
+    def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, method=None):
+        return self.compare(ref_image, query_image, ref_feats, query_feats, delta, method), None
+
+
+def test_the_camera_method_is_chosen_on_the_clean_run_and_runs_every_comparison(tmp_path: Path) -> None:
+    """The eval scores what the service runs: the method check on the reference run's calibration pairs, then
+    every comparison of the camera (first reference, confirmation, Δ sweep, panels) by the chosen method."""
+    root = make_runs_dataset(tmp_path / "ds")
+    for loud, want in ((0, "homography"), (2, "")):
+        det = MethodDetector(loud)
+        out = tmp_path / f"out{loud}"
+        r = evaluate(root, out, {"progress": False, "delta_subset": 2, "panels": 1}, pipeline=det)
+        cal = r["calibration"]
+        n = cal["method_pairs"]  # consecutive reference frames, every one compared here
+        assert cal["method"] == want and n >= 3, cal["method_source"]
+        assert cal["method_false"] == (0.0 if not loud else pytest.approx(loud, abs=0.5))
+        assert det.methods[:n] == ["homography"] * n  # the check
+        assert set(det.methods[n:]) == {want or None}  # every comparison after it
+        assert f"- method: **{want or 'the preset' + chr(39) + 's own'}**" in (out / "report.md").read_text()
+    det = MethodDetector(0)
+    r = evaluate(root, None, {"progress": False, "delta_subset": 0, "method_check": False}, pipeline=det)
+    assert r["calibration"]["method"] == "" and set(det.methods) == {None}
+    # a pipeline of another method (the paper's; DiffDetector has no ``conf``) is never checked or switched
+    assert evaluate(root, None, {"progress": False, "delta_subset": 0}, pipeline=DiffDetector())["calibration"][
+        "method"] == ""
+
+
 def test_evaluate_pairs_mode(tmp_path: Path) -> None:
     root = make_pairs_dataset(tmp_path / "ds")
     r = evaluate(root, None, {"progress": False}, pipeline=DiffDetector())

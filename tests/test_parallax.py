@@ -80,3 +80,24 @@ def test_new_object_on_a_table_is_found_and_depth_edges_are_not(pipeline, bank, 
     assert report.regions[int(iou.argmax())].kind != "missing"
     # nothing else: a region away from the object lies on a depth edge (table against wall or floor)
     assert (iou > 0).all(), (boxes.tolist(), truth.tolist())
+
+
+def test_the_calibrated_method_override_runs_the_homography_method(pipeline, bank):
+    """A camera whose clean run the homography method passes quietly (``detector.calibrate.check_method``)
+    is compared by that method: the default pipeline with ``method="homography"`` reports what the
+    ``homography`` preset reports; anything but a known method is refused by name."""
+    from detector.pipeline import Pipeline
+    from fleet.conf import ConfigError
+
+    ref, _ = _view(_scene(False, bank), 0.0)
+    query, _ = _view(_scene(True, bank), 0.3)
+    hom = Pipeline("homography", backend=pipeline.backend)
+    want = hom.compare(ref, query)
+    got = pipeline.compare(ref, query, method="homography")
+    assert got.status == want.status == "ok"
+    assert [(r.bbox, r.kind) for r in got.regions] == [(r.bbox, r.kind) for r in want.regions]
+    own = pipeline.compare(ref, query)  # at 30 cm the homography method also flags the depth edges
+    assert own.status == "ok" and [r.bbox for r in own.regions] != [r.bbox for r in got.regions]
+    assert pipeline.conf["method"] == "parallax"  # the override changed no setting
+    with pytest.raises(ConfigError, match="method override"):
+        pipeline.compare(ref, query, method="magic")

@@ -58,7 +58,12 @@ def test_worker_passes_errors_back_and_keeps_serving(worker):
     with pytest.raises(FeatureError, match="dtype"):
         worker.extract(np.zeros((64, 64), np.float32))
     p = make_pair("added", size=(320, 240), seed=4)
-    assert len(worker.extract(p.query)) > 0  # the same process answers the next call
+    qf = worker.extract(p.query)
+    assert len(qf) > 0  # the same process answers the next call
+    # the camera's calibrated method travels to the worker with the comparison (and is checked there)
+    with pytest.raises(ConfigError, match="method override must be"):
+        worker.compare(p.ref, p.query, None, qf, 0.2, method="magic")
+    assert worker.compare(p.ref, p.query, None, qf, 0.2, method="homography").status == "ok"
     assert worker.restarts == 0
 
 

@@ -9,7 +9,17 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
-from conftest import base_pose, diff_pipeline, paste, slow_pipeline, view, wait_until, write_clean_run
+from conftest import (
+    base_pose,
+    diff_pipeline,
+    method_pipeline,
+    paste,
+    quiet_method_pipeline,
+    slow_pipeline,
+    view,
+    wait_until,
+    write_clean_run,
+)
 
 from fleet import bus, keys, messages
 from fleet.conf import ConfigError
@@ -66,12 +76,14 @@ def fleet(router, write_fleet, tmp_path):
         with bus.open_session(bus.client_of(conf.bus)) as s:
             svc.run(s, stop, d_ready)
 
-    threads = [threading.Thread(target=serve.main, args=(conf, [run], stop),
-                                kwargs=dict(ready_event=s_ready, pipeline_factory=diff_pipeline,
-                                            serve_conf={"calibration_pairs": 4}))]
+    threads: list[threading.Thread] = []
 
     def start(**kw):
         holder.update(kw)
+        threads.append(threading.Thread(target=serve.main, args=(conf, [run], stop),
+                                        kwargs=dict(ready_event=s_ready,
+                                                    pipeline_factory=holder.get("store_factory", diff_pipeline),
+                                                    serve_conf={"calibration_pairs": 4})))
         threads[0].start()
         assert s_ready.wait(60)
         threads.append(threading.Thread(target=detector))
@@ -133,6 +145,62 @@ def test_reports_match_ground_truth(fleet, collect):
         else:
             assert r.report.regions == [] and r.query_jpeg == b""
         assert r.latency_ms > 0 and "store_wait_ms" in r.report.timings_ms and "pipeline_ms" in r.report.timings_ms
+
+
+def test_the_method_the_store_calibrated_is_the_one_the_detector_runs(fleet, collect):
+    """A camera whose clean run the homography method passes quietly: the store says so in its reply and
+    the detector compares that camera's frames by the homography method (its regions score 0.5 here)."""
+    conf, client, start = fleet
+    start(factory=method_pipeline, store_factory=quiet_method_pipeline)
+    col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
+    robot = Robot(client, conf)
+    for i in range(41):
+        robot.pose(100.0 + i / 20.0, 0.5 * i / 20.0)
+    robot.frame(101.0, paste(view(0.5), OBJ))
+    reps = wait_reports(col, 1)
+    robot.close()
+    rep = reps[0].report
+    assert rep.status == "ok" and rep.regions, rep.reason
+    assert any(_overlaps(r.bbox, OBJ) for r in rep.regions)
+    assert {r.score for r in rep.regions} == {0.5}, "the detector did not run the store's method"
+
+
+def test_method_preset_keeps_the_presets_method_whatever_the_store_says(router, write_fleet, tmp_path, collect):
+    from detector import service
+    from store import serve
+
+    conf = write_fleet(router.endpoint, ["r1"], detector='delta = 0.2\nmethod = "preset"',
+                       store="record_anomalies = false")
+    run = write_clean_run(tmp_path / "clean.mcap", "r1", conf)
+    stop, s_ready, d_ready = threading.Event(), threading.Event(), threading.Event()
+    store = threading.Thread(target=serve.main, args=(conf, [run], stop), kwargs=dict(
+        ready_event=s_ready, pipeline_factory=quiet_method_pipeline, serve_conf={"calibration_pairs": 4}))
+
+    def detector() -> None:
+        svc = service.DetectorService(conf, "d1", ["r1"], None, method_pipeline)
+        with bus.open_session(bus.client_of(conf.bus)) as s:
+            svc.run(s, stop, d_ready)
+
+    det = threading.Thread(target=detector)
+    try:
+        store.start()
+        assert s_ready.wait(60)
+        det.start()
+        assert d_ready.wait(60)
+        with bus.open_session(bus.client_of(conf.bus)) as client:
+            col = collect(client, keys.all_anomalies(conf.site), messages.AnomalyReport)
+            robot = Robot(client, conf)
+            for i in range(41):
+                robot.pose(100.0 + i / 20.0, 0.5 * i / 20.0)
+            robot.frame(101.0, paste(view(0.5), OBJ))
+            rep = wait_reports(col, 1)[0].report
+            robot.close()
+    finally:
+        stop.set()
+        for t in (store, det):
+            if t.ident:
+                t.join(30)
+    assert rep.status == "ok" and rep.regions and {r.score for r in rep.regions} == {0.9}
 
 
 def _overlaps(a, b) -> bool:

@@ -7,7 +7,7 @@ import threading
 import msgspec
 import numpy as np
 import pytest
-from conftest import base_pose, diff_pipeline, wait_until, write_clean_run
+from conftest import MethodPipeline, base_pose, diff_pipeline, wait_until, write_clean_run
 
 from fleet import bus, keys, messages
 from fleet.geometry import Pose
@@ -127,7 +127,7 @@ def test_calibration_queryable_and_caches_survive_a_restart(served):
     cal = msgspec.msgpack.decode(replies[0].ok.payload.to_bytes())
     assert set(cal) == {"front"} and cal["front"]["backend"] == "orb" and 0 <= cal["front"]["delta"] < 1
     # DBSCAN's eps is calibrated once per camera and stored beside Δ, with the pairs and the rule used
-    assert cal["front"]["version"] == 2 and cal["front"]["eps"] > 0 and len(cal["front"]["pairs"]) == 4
+    assert cal["front"]["version"] == 3 and cal["front"]["eps"] > 0 and len(cal["front"]["pairs"]) == 4
     assert cal["front"]["pair_rule"].startswith(("pairs chosen by pose", "pairs of frames i, i+1"))
     feats = list(run.parent.glob("clean.mcap.features-orb-*.msgpack"))
     calib = list(run.parent.glob("clean.mcap.calib-orb-*.json"))
@@ -150,6 +150,32 @@ def test_calibration_queryable_and_caches_survive_a_restart(served):
     st.prepare("orb")
     assert pipe.n == 0
     assert st.calibration("front", "orb").delta == pytest.approx(cal["front"]["delta"])
+
+
+def test_each_camera_gets_the_method_its_clean_run_supports(router, write_fleet, tmp_path):
+    """The store's calibration runs the homography method over the camera's clean pairs: quiet there → that
+    camera's detectors are told to use it (``ReferenceReply.method``); loud → the preset's method."""
+    from store.serve import ReferenceStore, load_run
+
+    conf = write_fleet(router.endpoint, ["r1"], store="record_anomalies = false")
+    run = write_clean_run(tmp_path / "clean.mcap", "r1", conf)
+    for clean_regions, want in ((0, "homography"), (1, ""), (3, "")):
+        pipe = MethodPipeline(clean_regions)
+        st = ReferenceStore(load_run(run, conf), conf, {"calibration_pairs": 4, "method_pairs": 4, "cache": False},
+                            lambda name, pipe=pipe: pipe)
+        cal = st.calibration("front", "orb")
+        assert cal.method == want and cal.method_pairs == 4 and cal.method_false == clean_regions, cal.method_why
+        assert pipe.methods == ["homography"] * 4
+        reply = st.answer(messages.ReferenceQuery("r1", "front", camera_pose(conf, 1.0), backend="orb"))
+        assert reply.candidates and reply.method == want
+        assert messages.decode(messages.encode(reply), messages.ReferenceReply).method == want  # on the wire
+    # switched off, or a pipeline of another method (the paper's, a test double): no check, no switch
+    pipe = MethodPipeline(0)
+    st = ReferenceStore(load_run(run, conf), conf, {"calibration_pairs": 4, "cache": False, "method_check": False},
+                        lambda name: pipe)
+    assert st.calibration("front", "orb").method == "" and pipe.methods == []
+    st = ReferenceStore(load_run(run, conf), conf, {"calibration_pairs": 4, "cache": False}, diff_pipeline)
+    assert st.calibration("front", "orb").method == ""
 
 
 def test_missing_run_is_a_clear_error(router, write_fleet, tmp_path):
