@@ -57,7 +57,7 @@ default_conf: dict[str, Any] = {
     # choose each camera's comparison method on consecutive clean-run keyframes (detector.calibrate.check_method):
     # the homography method where it reports (almost) nothing on the clean run, else the preset's
     "method_check": True,
-    "method_pairs": 12,  # pairs it compares (~0.4 s each at 640×480 on one core of this 2-core host)
+    "method_pairs": 12,  # pairs it compares, one per core at a time (a match and the homography method's regions)
     "max_pose_gap_s": 1.0,  # no keyframe where the bracketing poses are further apart than this
     "cache": True,  # cache features / calibration next to the run files
     "eager": True,  # extract + calibrate the configured backend before answering (else on first query)
