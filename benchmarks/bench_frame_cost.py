@@ -1,13 +1,15 @@
 """CPU per frame as the detector service spends it, the slow path against the fast one (a benchmark, not a test).
 
-    python benchmarks/bench_frame_cost.py [--frames 40] [--rounds 2]
+    python benchmarks/bench_frame_cost.py [--frames 40] [--rounds 2] [--method store|preset]
 
 The frames are the simulated query pass that ``bench_fleet.py`` replays (sim site ``demo``, 640×480,
 rendered once under ``runs/bench/``); the store runs in this process over the clean pass (features and
 dense maps prepared, i.e. "reference features cached"), answers each frame's reference query by its camera
 pose, and each frame is processed as ``detector.compare.FrameComparison`` does it: the query's features,
 the comparison with the best reference, and the multi-reference confirmation against the next one when the
-first comparison found regions. One torch / OpenCV thread; CPU time of this thread (``time.thread_time``).
+first comparison found regions, by the method the store calibrated for the camera (``ReferenceReply.method``,
+as the service does by default; ``--method preset``: always the preset's). One torch / OpenCV thread; CPU
+time of this thread (``time.thread_time``).
 
 - **slow path** (before issue 10): the query's features from ``backend.extract``, and every comparison runs
   XFeat again for the dense maps it needs (the query's once, each reference's);
@@ -40,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=40, help="query frames, spread over the pass")
     ap.add_argument("--rounds", type=int, default=2, help="passes over the frames; each frame's lowest CPU is kept")
     ap.add_argument("--backend", default="xfeat-lighterglue")
+    ap.add_argument("--method", choices=("store", "preset"), default="store",
+                    help="the comparison method: the one the store calibrated for the camera on the clean run (as "
+                         "the service's default [detector] method = \"store\"), or always the preset's")
     args = ap.parse_args(argv)
 
     import cv2
@@ -86,8 +91,9 @@ def main(argv: list[str] | None = None) -> int:
 
         def compare(kf: messages.Keyframe):  # as FrameComparison.process: the report and its matched flags
             ref = images.decode(kf.jpeg, "jpeg")
+            kw = {"method": reply.method} if reply.method and args.method == "store" else {}
             rep, trace = pipe.compare_traced(ref, img, kf.features, qf, reply.delta, eps=reply.eps,
-                                             ref_dense=kf.dense if fast_path else None)
+                                             ref_dense=kf.dense if fast_path else None, **kw)
             return rep, trace.query_matched
 
         rep, _ = compare(reply.candidates[0])
@@ -111,11 +117,14 @@ def main(argv: list[str] | None = None) -> int:
                 cpu[k][i] = min(cpu[k][i], v)
             same += r_slow == r_fast
     n = len(jobs) * max(1, args.rounds)
+    chosen = {r.method for _, r in jobs}
+    method = (f"the store's for this camera: {', '.join(sorted(m or 'the preset' + chr(39) + 's' for m in chosen))}"
+              if args.method == "store" else f"the preset's ({conf.detector.preset})")
     med = {k: float(np.median(v)) for k, v in cpu.items()}
     mean = {k: float(np.mean(v)) for k, v in cpu.items()}
     print(f"`python benchmarks/bench_frame_cost.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "
           f"{len(jobs)} frames × {args.rounds} rounds, backend {be.name} {be.settings()}, one thread, "
-          f"load average {os.getloadavg()[0]:.2f}; reports identical in {same} of {n} frame runs\n")
+          f"load average {os.getloadavg()[0]:.2f}; method {method}; reports identical in {same} of {n} frame runs\n")
     print("| path | CPU ms / frame, median | mean | ÷ one SIFT extraction (median) |\n|---|---|---|---|")
     labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"), ("sift", "one OpenCV SIFT extraction"))
     for k, label in labels:

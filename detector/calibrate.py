@@ -36,12 +36,12 @@ revisits and verifies every region against strict cues; the homography method (o
 photometric change map) finds far more where one plane and the colours explain the scene (the simulator:
 F1 0.540 against 0.307) and floods the operator where they do not (real rooms: 3.9 false alarms per
 change-free frame, 5 per TUM pair). Which case a camera is in shows on its clean run, which holds no change
-by construction: the homography method compares pairs of consecutive clean-run frames (``consecutive_pairs``)
-at the calibrated Δ, and every region it reports there is false. At most ``METHOD_MAX_FALSE`` per pair over
-at least ``METHOD_MIN_PAIRS`` compared pairs → this camera takes the homography method, else the preset's
-(BENCHMARKS.md "Which method, from the clean run"). Not Δ's pose-chosen pairs: a pure yaw is a homography
-whatever the scene, so it cannot show parallax. Consecutive frames are a wider baseline than a revisit of
-the same pose, so the check errs towards the parallax method.
+by construction: the homography method compares pairs of clean-run frames a revisit's baseline apart
+(``method_pairs``) at the calibrated Δ, and every region it reports there is false. At most
+``METHOD_MAX_FALSE`` per pair over at least ``METHOD_MIN_PAIRS`` compared pairs → this camera takes the
+homography method, else the preset's (BENCHMARKS.md "Which method, from the clean run"). Not Δ's
+pose-chosen pairs: a pure yaw is a homography whatever the scene, so it cannot show parallax; not frames
+i, i + 1 either, whose baseline is the recording rate's.
 
 One ``match`` per pair at Δ = 0, thresholded for every Δ (the Matches contract): a sweep costs one
 matching pass per pair. The file format is ``Calibration`` (version 3; versions 1 (Δ only) and 2 are read).
@@ -221,6 +221,8 @@ METHOD_MAX_FALSE = 0.5  # homography method's false regions per clean pair at mo
 # change-free frames (≤ 0.5 false alarms each). Measured (BENCHMARKS.md): 0.08–0.42 on the simulator's three
 # sites, 3.67 on the real ObChange clean run, 4.50 on the TUM office frames i, i + 1
 METHOD_MIN_PAIRS = 3  # clean pairs it must have compared for the figure to mean anything
+METHOD_BASELINE_M = (0.1, 0.3)  # the check's pairs: the first later frame ≥ 0.1 m away, if within 0.3 m
+METHOD_MAX_ROT_DEG = 10.0  # … and turned by at most this
 
 
 class MethodCheck(msgspec.Struct, frozen=True):
@@ -267,6 +269,41 @@ def check_method(compare: Callable[[Any, Any], Any], pairs: Iterable[tuple[Any, 
                                                   f"clean pair over {n} (≤ {max_false:g}): it is used")
     return MethodCheck("", rate, n, f"the homography method reported {rate:.2f} false regions per clean pair over "
                                     f"{n} (> {max_false:g}): the preset's method")
+
+
+def method_pairs(poses: Sequence[Any], n: int, usable: Sequence[bool] | None = None,
+                 groups: Sequence[Any] | None = None) -> tuple[list[tuple[int, int]], str]:
+    """The method check's clean pairs, and how they were chosen: a revisit's baseline, not the frame rate's.
+
+    With poses: for each frame, the first later frame of its sequence (within ``PAIR_MAX_GAP``) whose camera
+    centre is at least ``METHOD_BASELINE_M[0]`` away, kept when it is within ``METHOD_BASELINE_M[1]`` and
+    turned by at most ``METHOD_MAX_ROT_DEG`` — the scale at which a revisit differs from its nearest
+    reference (ObChange's revisits: 0–0.15 m; the simulator's: 0.15–0.3 m path offsets). Frames i, i + 1
+    would make the check depend on the recording rate: at 20 Hz and 0.5 m/s they are 2.5 cm apart, where
+    one homography explains any room. ``n`` pairs at most, spread over the run. Without poses: frames i,
+    i + 1 (``consecutive_pairs``)."""
+    ok = list(usable) if usable is not None else [True] * len(poses)
+    if all(p is None for p in poses):
+        return consecutive_pairs(len(poses), n, 1, ok, groups), "pairs of frames i, i+1 (no poses)"
+    lo, hi = METHOD_BASELINE_M
+    cand = []
+    for i, a in enumerate(poses):
+        if a is None or not ok[i]:
+            continue
+        for j in range(i + 1, min(len(poses), i + 1 + PAIR_MAX_GAP)):
+            b = poses[j]
+            if b is None or not ok[j] or (groups is not None and groups[j] != groups[i]):
+                continue
+            d = float(np.linalg.norm(np.asarray(b.t) - np.asarray(a.t)))
+            if d >= lo:
+                turn = float(np.degrees((a.rotation.inv() * b.rotation).magnitude()))
+                if d <= hi and turn <= METHOD_MAX_ROT_DEG:
+                    cand.append((i, j))
+                break
+    if n > 0 and len(cand) > n:
+        idx = np.unique(np.linspace(0, len(cand) - 1, n).round().astype(int))
+        cand = [cand[k] for k in idx]
+    return cand, f"pairs of clean frames {lo:g}–{hi:g} m apart (a revisit's baseline)"
 
 
 def with_method(cal: Calibration, check: MethodCheck) -> Calibration:

@@ -186,16 +186,16 @@ def _spread(items: Sequence[Any], n: int) -> list[Any]:
 Source = tuple[Any, Callable[[], np.ndarray]]  # (cache key, image loader)
 
 
-def calibration_pairs(ds: Dataset, conf: dict[str, Any], consecutive: bool = False
+def calibration_pairs(ds: Dataset, conf: dict[str, Any], for_method: bool = False
                       ) -> tuple[list[tuple[Source, Source]], str, list[str]]:
     """Clean pairs for self-calibration, a sentence saying how they were chosen, and their names.
 
     Runs mode: the reference run's pairs by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose,
-    else frames i, i + step), or with ``consecutive`` frames i, i + step (the method check's pairs,
-    ``detector.calibrate.consecutive_pairs``). Pairs mode: the reference images of consecutive pairs. Cache
-    keys match the jobs', so no image is extracted twice.
+    else frames i, i + step), or with ``for_method`` the method check's (``detector.calibrate.method_pairs``:
+    frames a revisit's baseline apart). Pairs mode: the reference images of consecutive pairs. Cache keys
+    match the jobs', so no image is extracted twice.
     """
-    from detector.calibrate import choose_pairs, consecutive_pairs
+    from detector.calibrate import choose_pairs, method_pairs
 
     n, step = conf["calibration_pairs"], max(1, conf["calibration_step"])
     if ds.mode == "runs":
@@ -206,12 +206,11 @@ def calibration_pairs(ds: Dataset, conf: dict[str, Any], consecutive: bool = Fal
             return ("ref", i), lambda: ref.image(i)
 
         usable = [i not in ref.missing for i in range(len(ref))]
-        if consecutive:
-            chosen = consecutive_pairs(len(ref), n, step, usable)
-            rule = f"pairs of frames i, i+{step}"
+        poses = [None if i in ref.missing else ref.camera_pose(i, max_gap=conf["pose_max_gap"])
+                 for i in range(len(ref))]
+        if for_method:
+            chosen, rule = method_pairs(poses, n, usable)
         else:
-            poses = [None if i in ref.missing else ref.camera_pose(i, max_gap=conf["pose_max_gap"])
-                     for i in range(len(ref))]
             chosen, rule = choose_pairs(poses, n, step, usable=usable)
         pairs = [(src(i), src(j)) for i, j in chosen]
         names = [f"{ref.frames[i][1].name} → {ref.frames[j][1].name}" for i, j in chosen]
@@ -281,9 +280,10 @@ def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
             (ia, fa), (ib, fb) = cached(*a), cached(*b)
             return pipeline.compare(ia, ib, ref_feats=fa, query_feats=fb, delta=delta, method="homography")
 
-        chk = check_method(compare, calibration_pairs(ds, conf, consecutive=True)[0])
+        mpairs, mrule, _ = calibration_pairs(ds, conf, for_method=True)
+        chk = check_method(compare, mpairs)
         out.update(method=chk.method, method_false=chk.false_per_pair, method_pairs=chk.pairs,
-                   method_source=chk.why)
+                   method_source=f"{chk.why} ({mrule})")
     return out
 
 

@@ -425,15 +425,15 @@ class ReferenceStore:
         return cal
 
     def _check_method(self, name: str, cal: Any, frames: list[RefFrame]) -> Any:
-        """``cal`` with the camera's method chosen on consecutive clean-run keyframes of one robot
-        (``detector.calibrate.check_method``: the homography method where it stays quiet, else the preset's)."""
-        from detector.calibrate import check_method, consecutive_pairs, with_method
+        """``cal`` with the camera's method chosen on clean-run keyframes of one robot a revisit's baseline apart
+        (``detector.calibrate.method_pairs`` / ``check_method``: the homography method where it stays quiet,
+        else the preset's)."""
+        from detector.calibrate import MethodCheck, check_method, method_pairs, with_method
 
         st = self.backend(name)
-        stride = max(1, int(self.serve_conf["calibration_stride"]))
-        chosen = [(frames[i], frames[j]) for i, j in consecutive_pairs(
-            len(frames), int(self.serve_conf["method_pairs"]), stride, groups=[f.robot_id for f in frames])
-            if frames[j].stamp > frames[i].stamp]
+        idx, rule = method_pairs([f.camera_pose for f in frames], int(self.serve_conf["method_pairs"]),
+                                 groups=[f.robot_id for f in frames])
+        chosen = [(frames[i], frames[j]) for i, j in idx if frames[j].stamp > frames[i].stamp]
 
         def compare(a: RefFrame, b: RefFrame) -> Any:
             fa, fb = self.features(name, [a, b])
@@ -442,8 +442,8 @@ class ReferenceStore:
 
         threads = int(self.serve_conf["prepare_threads"]) or _usable_cores()  # as the first start's extraction
         chk = check_method(compare, chosen, workers=max(1, min(threads, len(chosen))))
-        log.info("camera %s: %s", cal.camera, chk.why)
-        return with_method(cal, chk)
+        log.info("camera %s: %s (%s)", cal.camera, chk.why, rule)
+        return with_method(cal, MethodCheck(chk.method, chk.false_per_pair, chk.pairs, f"{chk.why} ({rule})"))
 
     def _calibration_pairs(self, frames: list[RefFrame]) -> tuple[list[tuple[RefFrame, RefFrame]], str]:
         """Clean pairs of one camera by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose, else

@@ -354,3 +354,29 @@ def test_method_check_takes_the_homography_method_only_where_it_is_quiet_on_the_
     # several pairs at once (the store's first start) count the same
     assert check_method(sparse, pairs, workers=3) == chk
     assert check_method(quiet, pairs, workers=2) == check_method(quiet, pairs)
+
+
+def test_method_pairs_take_a_revisits_baseline_not_the_recording_rate():
+    from scipy.spatial.transform import Rotation
+
+    from detector.calibrate import method_pairs
+    from fleet.geometry import Pose
+
+    def run(step_m: float, n: int, yaw_deg: float = 0.0) -> list:
+        return [Pose((i * step_m, 0.0, 1.0), tuple(Rotation.from_euler("z", i * yaw_deg, degrees=True).as_quat()))
+                for i in range(n)]
+
+    # 20 Hz at 0.6 m/s: frames 3 cm apart, where one homography explains any room → pairs 4 frames apart
+    pairs, rule = method_pairs(run(0.03, 40), 0)
+    assert pairs and all(j - i == 4 for i, j in pairs) and "0.1–0.3 m apart" in rule
+    assert len(method_pairs(run(0.03, 40), 5)[0]) == 5  # spread over the run
+    # 1 Hz: frames 0.5 m apart, wider than a revisit → none, and the check keeps the preset's method
+    assert method_pairs(run(0.5, 20), 0)[0] == []
+    # turning 15° per frame → none; two robots' runs are never paired across
+    assert method_pairs(run(0.1, 20, yaw_deg=15.0), 0)[0] == []
+    groups = ["a"] * 5 + ["b"] * 5
+    pairs, _ = method_pairs(run(0.1, 10), 0, groups=groups)
+    assert pairs and all(groups[i] == groups[j] for i, j in pairs)
+    # no poses (pairs-mode datasets): consecutive frames
+    pairs, rule = method_pairs([None] * 6, 0)
+    assert pairs == [(i, i + 1) for i in range(5)] and "no poses" in rule
