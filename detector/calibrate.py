@@ -218,8 +218,8 @@ def find_knee(deltas: Sequence[float], curve: Sequence[float]) -> float | None:
 # ------------------------------------------------------------------------------------ which method
 
 METHOD_MAX_FALSE = 0.5  # homography method's false regions per clean pair at most: issue 8's target for
-# change-free frames (≤ 0.5 false alarms each). Measured (BENCHMARKS.md): 0.08–0.42 on the simulator's three
-# sites, 3.67 on the real ObChange clean run, 4.50 on the TUM office frames i, i + 1
+# change-free frames (≤ 0.5 false alarms each). Measured (BENCHMARKS.md): 0.17 / 0.33 / 0.75 on the simulator's
+# plant / warehouse / office sites, 4.50 on the TUM office frames; the ObChange clean run has no pair a revisit apart
 METHOD_MIN_PAIRS = 3  # clean pairs it must have compared for the figure to mean anything
 METHOD_BASELINE_M = (0.1, 0.3)  # the check's pairs: the first later frame ≥ 0.1 m away, if within 0.3 m
 METHOD_MAX_ROT_DEG = 10.0  # … and turned by at most this

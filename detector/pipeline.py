@@ -26,7 +26,7 @@ Three methods (``conf["method"]``, chosen by the presets):
 and the colours explain the scene (the simulator's sites) the homography method finds far more. Which case
 a camera is in is measured on its own clean run at calibration time, beside Δ
 (``detector.calibrate.check_method``): where the homography method reports at most 0.5 regions per pair of
-consecutive clean frames (all false: nothing changed), that camera's frames are compared by it
+clean frames a revisit's baseline apart (all false: nothing changed), that camera's frames are compared by it
 (``compare(..., method="homography")``, passed by the store's reply and by ``fleetwatch eval``); elsewhere
 by the preset's method. The ``paper`` preset is never switched.
 

@@ -46,7 +46,7 @@ the background between them joins into frame-sized components, and cutting them 
    office than in the warehouse), which is why planar scenes take the homography method
    (``planar_share``) and why this method scores lower on the simulator (BENCHMARKS.md); a camera whose
    clean run the homography method passes quietly is compared by that method instead
-   (``detector.calibrate.check_method``), which is what the simulator's sites get. Calibrating these
+   (``detector.calibrate.check_method``), which is what two of the simulator's three sites get. Calibrating these
    thresholds per camera from the clean run's own change-free pairs, as Δ is, remains open.
 3. **One region per object** (``suppress``): a proposal overlapping a more changed one by more than
    ``nms_overlap`` of the smaller box goes.

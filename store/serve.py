@@ -54,7 +54,7 @@ default_conf: dict[str, Any] = {
     "workers": 4,  # threads answering queries (feature extraction releases the GIL in OpenCV / torch)
     "calibration_pairs": 16,  # clean-run pairs per camera used to self-calibrate Δ and eps
     "calibration_stride": 1,  # frames between the two members of a calibration pair
-    # choose each camera's comparison method on consecutive clean-run keyframes (detector.calibrate.check_method):
+    # choose each camera's comparison method on clean keyframes a revisit apart (detector.calibrate.check_method):
     # the homography method where it reports (almost) nothing on the clean run, else the preset's
     "method_check": True,
     "method_pairs": 12,  # pairs it compares, one per core at a time (a match and the homography method's regions)
