@@ -43,7 +43,7 @@ default_conf: dict[str, Any] = {
     "delta": None,  # None = self-calibrate; a number = use it (recorded as the Δ source)
     "calibration_pairs": 12,  # consecutive reference-frame pairs used for self-calibration
     "calibration_step": 1,  # frames between the two images of a calibration pair
-    "method_check": True,  # choose the camera's method on the calibration pairs (detector.calibrate.check_method)
+    "method_check": True,  # choose the camera's method on its reference run (detector.calibrate.check_method)
     "limit": 0,  # score at most this many query frames (0 = all), spread evenly over the dataset
     "delta_grid": [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9],  # F1-vs-Δ plot
     "delta_subset": 24,  # frames re-compared over the Δ grid (0 = no plot)
@@ -278,7 +278,8 @@ def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
 
         def compare(a: Any, b: Any) -> Any:
             (ia, fa), (ib, fb) = cached(*a), cached(*b)
-            return pipeline.compare(ia, ib, ref_feats=fa, query_feats=fb, delta=delta, method="homography")
+            return pipeline.compare(ia, ib, ref_feats=fa, query_feats=fb, delta=delta, eps=cal.eps,
+                                    method="homography")  # as the frames will be compared (Δ, eps)
 
         mpairs, mrule, _ = calibration_pairs(ds, conf, for_method=True)
         chk = check_method(compare, mpairs)

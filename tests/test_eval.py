@@ -143,7 +143,8 @@ class MethodDetector(DiffDetector):
         self.loud = loud
         self.methods: list[str | None] = []
 
-    def compare(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, method=None) -> Report:
+    def compare(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, eps=None,
+                method=None) -> Report:
         self.methods.append(method)
         rep = super().compare(ref_image, query_image, ref_feats, query_feats, delta)
         if method == "homography" and self.loud and rep.status == "ok":
@@ -153,7 +154,7 @@ class MethodDetector(DiffDetector):
         return rep
 
     def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, method=None):
-        return self.compare(ref_image, query_image, ref_feats, query_feats, delta, method), None
+        return self.compare(ref_image, query_image, ref_feats, query_feats, delta, method=method), None
 
 
 def test_the_camera_method_is_chosen_on_the_clean_run_and_runs_every_comparison(tmp_path: Path) -> None:
