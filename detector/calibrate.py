@@ -402,8 +402,8 @@ def choose_pairs(poses: Sequence[Any], n: int, step: int = 1, usable: Sequence[b
 def consecutive_pairs(n_frames: int, n: int, step: int = 1, usable: Sequence[bool] | None = None,
                       groups: Sequence[Any] | None = None) -> list[tuple[int, int]]:
     """Up to ``n`` pairs of frames ``i, i + step`` spread over a run of ``n_frames`` (``usable``: frames that
-    have an image; ``groups``: pairs stay within one sequence). The method check's pairs (``check_method``),
-    and ``choose_pairs``' second rule."""
+    have an image; ``groups``: pairs stay within one sequence). ``choose_pairs``' second rule, and the
+    method check's pairs where there are no poses (``method_pairs``)."""
     ok = list(usable) if usable is not None else [True] * n_frames
     step = max(1, int(step))
     cand = [(i, i + step) for i in range(n_frames - step) if ok[i] and ok[i + step]
