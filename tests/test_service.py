@@ -166,6 +166,8 @@ def test_the_method_the_store_calibrated_is_the_one_the_detector_runs(fleet, col
 
 
 def test_method_preset_keeps_the_presets_method_whatever_the_store_says(router, write_fleet, tmp_path, collect):
+    """``[detector] method = "preset"``: the store still calibrates the homography method for the camera, the
+    detector compares by the preset's method all the same (its regions score 0.9 here)."""
     from detector import service
     from store import serve
 
