@@ -5,11 +5,11 @@
 The frames are the simulated query pass that ``bench_fleet.py`` replays (sim site ``demo``, 640×480,
 rendered once under ``runs/bench/``); the store runs in this process over the clean pass (features and
 dense maps prepared, i.e. "reference features cached"), answers each frame's reference query by its camera
-pose, and each frame is processed as ``detector.compare.FrameComparison`` does it: the query's features,
-the comparison with the best reference, and the multi-reference confirmation against the next one when the
-first comparison found regions, by the method the store calibrated for the camera (``ReferenceReply.method``,
-as the service does by default; ``--method preset``: always the preset's). One torch / OpenCV thread; CPU
-time of this thread (``time.thread_time``).
+pose, and each frame is processed by the service's own call (``detector.compare.against_references``, as
+``FrameComparison.process`` makes it): the query's features, the comparison with the best reference, and the
+multi-reference confirmation against the next one when the first comparison found regions, by the method the
+store calibrated for the camera (``ReferenceReply.method``, as the service does by default; ``--method
+preset``: always the preset's). One torch / OpenCV thread; CPU time of this thread (``time.thread_time``).
 
 - **slow path** (before issue 10): the query's features from ``backend.extract``, and every comparison runs
   XFeat again for the dense maps it needs (the query's once, each reference's);
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
     import bench_fleet as bf
 
-    from detector.compare import confirm
+    from detector.compare import against_references
     from detector.features import get_backend
     from detector.pipeline import Pipeline
     from detector.service import default_conf as SERVICE_CONF
@@ -88,18 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     def run(pipe: Pipeline, img: np.ndarray, reply: messages.ReferenceReply, fast_path: bool):
         c0 = time.thread_time()
         qf = pipe.extract(img) if fast_path else be.extract(img)
-
-        def compare(kf: messages.Keyframe):  # as FrameComparison.process: the report and its matched flags
-            ref = images.decode(kf.jpeg, "jpeg")
-            kw = {"method": reply.method} if reply.method and args.method == "store" else {}
-            rep, trace = pipe.compare_traced(ref, img, kf.features, qf, reply.delta, eps=reply.eps,
-                                             ref_dense=kf.dense if fast_path else None, **kw)
-            return rep, trace.query_matched
-
-        rep, _ = compare(reply.candidates[0])
-        if rep.status == "ok" and rep.regions and len(reply.candidates) >= 2:
-            rep, _ = confirm(rep, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]),
-                             float(SERVICE_CONF["confirm_iou"]), qf.keypoints)
+        rep, _, _, _ = against_references(  # the service's own call (FrameComparison.process)
+            pipe, img, qf, reply, reply.delta, lambda kf: images.decode(kf.jpeg, "jpeg"),
+            float(SERVICE_CONF["confirm_iou"]), use_method=args.method == "store", use_dense=fast_path)
         return (time.thread_time() - c0) * 1e3, msgspec.structs.replace(rep, timings_ms={})
 
     cpu = {"slow": [np.inf] * len(jobs), "fast": [np.inf] * len(jobs), "sift": [np.inf] * len(jobs)}
@@ -118,8 +109,9 @@ def main(argv: list[str] | None = None) -> int:
             same += r_slow == r_fast
     n = len(jobs) * max(1, args.rounds)
     chosen = {r.method for _, r in jobs}
-    method = (f"the store's for this camera: {', '.join(sorted(m or 'the preset' + chr(39) + 's' for m in chosen))}"
-              if args.method == "store" else f"the preset's ({conf.detector.preset})")
+    preset_s = f"the preset's ({conf.detector.preset})"
+    method = (f"the store's for this camera: {', '.join(sorted(m or preset_s for m in chosen))}"
+              if args.method == "store" else preset_s)
     med = {k: float(np.median(v)) for k, v in cpu.items()}
     mean = {k: float(np.mean(v)) for k, v in cpu.items()}
     print(f"`python benchmarks/bench_frame_cost.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "

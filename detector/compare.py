@@ -143,6 +143,40 @@ def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[], Second | N
     return report, ""
 
 
+def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, reply: messages.ReferenceReply,
+                       delta: float, decode: Callable[[messages.Keyframe], np.ndarray | None],
+                       confirm_iou: float | None, use_method: bool = True, use_dense: bool = True
+                       ) -> tuple[Report, str, float, float]:
+    """One frame against the store's candidates, as the service compares it: the best candidate, then the
+    multi-reference confirmation (``confirm``) against the next ones when it found regions.
+
+    ``decode(keyframe)``: its image (None: unreadable); ``confirm_iou`` None: no confirmation; ``use_method``:
+    compare by the camera's calibrated method (``ReferenceReply.method``); ``use_dense``: use the store's dense
+    maps. Returns the report, the confirming reference ("" when none), and the ms spent on the first
+    comparison and on the confirmation. ``benchmarks/bench_frame_cost.py`` times this same call."""
+    backend = pipeline.backend.name
+
+    def compare(kf: messages.Keyframe) -> Second:
+        ref = decode(kf)
+        if ref is None:
+            return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
+        rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
+        kw: dict[str, Any] = {"ref_dense": kf.dense} if use_dense and kf.dense is not None else {}  # saves a pass
+        if use_method and reply.method:  # calibrated on the clean run (detector.calibrate.check_method)
+            kw["method"] = reply.method
+        rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps, **kw)
+        return rep, getattr(trace, "query_matched", None)
+
+    t0 = time.perf_counter()
+    report, _ = compare(reply.candidates[0])
+    t_compare = (time.perf_counter() - t0) * 1e3
+    confirmed_by = ""
+    if confirm_iou is not None and report.status == "ok" and report.regions and len(reply.candidates) >= 2:
+        report, confirmed_by = confirm(report, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]),
+                                       confirm_iou, qf.keypoints)
+    return report, confirmed_by, t_compare, (time.perf_counter() - t0) * 1e3 - t_compare
+
+
 def _cpu_ms(pipeline: Any) -> float:
     """CPU ms spent so far by ``pipeline``'s work: a worker process's own count (``detector.pool``), else this
     thread's CPU time (exact for a one-thread backend; the backend's other intra-op threads are not in it)."""
@@ -303,27 +337,11 @@ class FrameComparison:
             return fail(why, camera_pose=pose)
         self.stats.set_delta(frame.robot_id, frame.camera, delta)
 
-        def compare(kf: messages.Keyframe) -> Second:
-            ref = self._reference_image(kf)
-            if ref is None:
-                return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
-            rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
-            kw: dict[str, Any] = {} if kf.dense is None else {"ref_dense": kf.dense}  # the store's map saves a pass
-            if reply.method and self.conf.detector.method == "store":  # calibrated on the clean run
-                kw["method"] = reply.method  # (detector.calibrate.check_method)
-            rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps, **kw)
-            return rep, getattr(trace, "query_matched", None)
-
         best = reply.candidates[0]
-        t2 = time.perf_counter()
-        report, _ = compare(best)
-        t_compare = (time.perf_counter() - t2) * 1e3
-        confirmed_by = ""
-        if self.sc["confirm"] and report.status == "ok" and report.regions and len(reply.candidates) >= 2:
-            report, confirmed_by = confirm(
-                report, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]),
-                float(self.sc["confirm_iou"]), qf.keypoints)
-        t_confirm = (time.perf_counter() - t2) * 1e3 - t_compare
+        report, confirmed_by, t_compare, t_confirm = against_references(
+            pipeline, img, qf, reply, delta, self._reference_image,
+            float(self.sc["confirm_iou"]) if self.sc["confirm"] else None,
+            use_method=self.conf.detector.method == "store")
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync
         # cpu_ms: CPU time of the vision work (the worker process's, or this thread's in process)

@@ -428,7 +428,7 @@ class ReferenceStore:
         """``cal`` with the camera's method chosen on clean-run keyframes of one robot a revisit's baseline apart
         (``detector.calibrate.method_pairs`` / ``check_method``: the homography method where it stays quiet,
         else the preset's)."""
-        from detector.calibrate import MethodCheck, check_method, method_pairs, with_method
+        from detector.calibrate import check_method, method_pairs, with_method
 
         st = self.backend(name)
         idx, rule = method_pairs([f.camera_pose for f in frames], int(self.serve_conf["method_pairs"]),
@@ -443,7 +443,7 @@ class ReferenceStore:
         threads = int(self.serve_conf["prepare_threads"]) or _usable_cores()  # as the first start's extraction
         chk = check_method(compare, chosen, workers=max(1, min(threads, len(chosen))))
         log.info("camera %s: %s (%s)", cal.camera, chk.why, rule)
-        return with_method(cal, MethodCheck(chk.method, chk.false_per_pair, chk.pairs, f"{chk.why} ({rule})"))
+        return with_method(cal, msgspec.structs.replace(chk, why=f"{chk.why} ({rule})"))
 
     def _calibration_pairs(self, frames: list[RefFrame]) -> tuple[list[tuple[RefFrame, RefFrame]], str]:
         """Clean pairs of one camera by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose, else

@@ -171,7 +171,8 @@ def test_the_camera_method_is_chosen_on_the_clean_run_and_runs_every_comparison(
         assert cal["method_false"] == (0.0 if not loud else pytest.approx(loud, abs=0.5))
         assert det.methods[:n] == ["homography"] * n  # the check
         assert set(det.methods[n:]) == {want or None}  # every comparison after it
-        assert f"- method: **{want or 'the preset' + chr(39) + 's own'}**" in (out / "report.md").read_text()
+        name = want or "the preset's own"
+        assert f"- method: **{name}**" in (out / "report.md").read_text()
     det = MethodDetector(0)
     r = evaluate(root, None, {"progress": False, "delta_subset": 0, "method_check": False}, pipeline=det)
     assert r["calibration"]["method"] == "" and set(det.methods) == {None}
