@@ -24,9 +24,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from detector.evaluate import fmt, group_table, kind_line
-
 ROOT = Path(__file__).resolve().parent.parent
+# this checkout's code, not whichever fleetwatch the venv has installed (an old commit's worktree run with the
+# same venv otherwise scores the installed code); the worker processes inherit it through PYTHONPATH below
+sys.path.insert(0, str(ROOT))
+
+from detector.evaluate import fmt, group_table, kind_line  # noqa: E402
+
 # site:nuisance preset[:seed] — three sites, mild and hard nuisances (warehouse seed 2: seed 1 has no object
 # the simulator can move in view of the path)
 SITES = "office:mild,warehouse:hard:2,plant:mild"
@@ -215,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         keep = set(args.only.split(","))
         todo = [m for m in todo if m[0] in keep]
     results: dict[str, dict[str, Any]] = {}
-    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads),
+           "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     for label, preset, backend in todo:
         t = time.perf_counter()
         cmd = [sys.executable, __file__, "--worker", preset, backend or "-", "--data", str(args.data),
