@@ -8,8 +8,15 @@ FRAMES is one of
   form a pair);
 - a text file with one pair per line, ``ref_path query_path`` (relative to the file's folder; ``#``
   starts a comment): the user's own shifted pairs, used as given.
-Writes the calibration JSON (``--out``) and, with ``--plot``, the paper's figure; prints Δ*, eps and the
-pairs used. Exit codes: 0 calibrated (also with a documented fallback), 2 bad input or configuration.
+Then, as the store does at its first start, the camera's comparison method is chosen on the same clean
+frames (``detector.calibrate.check_method``: the homography method where it reports at most
+``METHOD_MAX_FALSE`` regions per clean pair, else the preset's): a run's pairs a revisit's baseline apart
+by pose (``method_pairs``), a folder's consecutive files, a pairs file's pairs. ``fleetwatch detect
+--calibration`` then compares by that method, so the CLI and the fleet decide the same way for one camera;
+``--no-method-check`` skips it (the ``paper`` preset never switches, so it is never checked).
+Writes the calibration JSON (``--out``) and, with ``--plot``, the paper's figure; prints Δ*, eps, the
+method and the pairs used. Exit codes: 0 calibrated (also with a documented fallback), 2 bad input or
+configuration.
 """
 
 from __future__ import annotations
@@ -31,13 +38,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="FILE", help="calibration JSON to write (default calibration-CAMERA.json)")
     parser.add_argument("--plot", metavar="PNG", help="write the cv/mp curve with its knee")
     parser.add_argument("--max-pairs", type=int, default=0, help="use at most this many pairs (0 = all)")
+    parser.add_argument("--preset", default="default",
+                        help="pipeline preset whose comparison method is checked (default 'default')")
+    parser.add_argument("--no-method-check", action="store_true",
+                        help="do not choose the camera's comparison method on the clean frames")
+    parser.add_argument("--method-pairs", type=int, default=12,
+                        help="clean pairs the method check compares at most (default 12, as the store)")
 
 
-def list_pairs(source: str | Path, max_pairs: int = 0) -> tuple[list[tuple[Path, Path]], str]:
+def list_pairs(source: str | Path, max_pairs: int = 0, for_method: bool = False) -> tuple[list[tuple[Path, Path]], str]:
     """The frame pairs of a run, a folder (consecutive files) or a pairs file, and how they were chosen.
 
-    Bad input raises ValueError naming the file."""
-    from detector.calibrate import choose_pairs
+    ``for_method``: the method check's pairs instead of Δ's — a run's by ``method_pairs`` (a revisit's
+    baseline apart), a folder's and a pairs file's the same as for Δ. Bad input raises ValueError naming the
+    file."""
+    from detector.calibrate import choose_pairs, method_pairs
     from fleet.dataset import DatasetError, read_run
 
     src = Path(source)
@@ -47,8 +62,10 @@ def list_pairs(source: str | Path, max_pairs: int = 0) -> tuple[list[tuple[Path,
         except DatasetError as e:
             raise ValueError(f"{src}: not a readable run: {e}") from e
         poses = [run.camera_pose(i) for i in range(len(run))]
-        chosen, rule = choose_pairs(poses, max_pairs, usable=[i not in run.missing for i in range(len(run))])
-        if not chosen:
+        usable = [i not in run.missing for i in range(len(run))]
+        chosen, rule = (method_pairs(poses, max_pairs, usable) if for_method
+                        else choose_pairs(poses, max_pairs, usable=usable))
+        if not chosen and not for_method:
             raise ValueError(f"{src}: no pair of frames to calibrate from ({len(run)} frames)")
         return [(run.frames[i][1], run.frames[j][1]) for i, j in chosen], f"{rule} of the run {src.name!r}"
     pairs, rule = _listed_pairs(src)
@@ -85,37 +102,43 @@ def run(args: argparse.Namespace) -> int:
     import warnings
 
     from detector.calibrate import CalibrationError, calibrate, plot_calibration, save_calibration
-    from detector.features import FeatureError, get_backend
-    from detector.pipeline import read_image
+    from detector.features import FeatureError
+    from detector.pipeline import PRESETS, Pipeline, read_image
     from fleet.conf import ConfigError
 
     def fail(msg: str) -> int:
         print(f"fleetwatch calibrate: {msg}", file=sys.stderr)
         return 2
 
+    if args.preset not in PRESETS:
+        return fail(f"unknown preset {args.preset!r} (one of {', '.join(PRESETS)})")
     try:
         pairs, rule = list_pairs(args.frames, args.max_pairs)
+        check = not args.no_method_check and PRESETS[args.preset].get("method") == "parallax"
+        mpairs, mrule = list_pairs(args.frames, args.method_pairs, for_method=True) if check else ([], "")
     except ValueError as e:
         return fail(str(e))
-    try:
-        backend = get_backend(args.backend)
+    try:  # the pipeline's own backend: Δ is calibrated on what the comparisons will run
+        pipe = Pipeline(preset=args.preset, backend=args.backend)
     except ImportError as e:
         return fail(f"backend {args.backend!r} is not available here: {e}")
-    except ConfigError as e:
+    except (ConfigError, FeatureError) as e:
         return fail(f"configuration error: {e}")
-    cache: dict[Path, object] = {}
+    backend = pipe.backend
+    cache: dict[Path, tuple[object, object]] = {}
 
-    def features(path: Path):
-        # consecutive pairs share frames: extract each frame once
+    def loaded(path: Path):
+        # consecutive pairs share frames: read and extract each frame once
         if path not in cache:
             if len(cache) > 4:
                 cache.clear()
-            cache[path] = backend.extract(read_image(path))
+            img = read_image(path)
+            cache[path] = (img, pipe.extract(img))
         return cache[path]
 
     def gen():
         for a, b in pairs:
-            yield features(a), features(b)
+            yield loaded(a)[1], loaded(b)[1]
 
     try:
         with warnings.catch_warnings(record=True) as caught:
@@ -128,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
         return fail(str(e))
     for w in caught:
         print(f"fleetwatch calibrate: warning: {w.message}", file=sys.stderr)
+    if check:
+        cal = _with_method(pipe, cal, mpairs, mrule, loaded)
     out = Path(args.out or f"calibration-{args.camera}.json")
     try:
         save_calibration(cal, out)
@@ -137,6 +162,21 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"cannot write {e.filename}: {e.strerror}")
     print(summary(cal, out))
     return 0
+
+
+def _with_method(pipe, cal, pairs: list[tuple[Path, Path]], rule: str, loaded):
+    """``cal`` with the camera's method chosen on ``pairs`` as the store chooses it (``check_method``; a pair
+    whose frame does not read is skipped with a warning naming it, as there)."""
+    import msgspec
+
+    from detector.calibrate import check_method, with_method
+
+    def compare(a: Path, b: Path):
+        (ia, fa), (ib, fb) = loaded(a), loaded(b)
+        return pipe.compare(ia, ib, fa, fb, delta=cal.delta, eps=cal.eps, method="homography")
+
+    chk = check_method(compare, pairs)
+    return with_method(cal, msgspec.structs.replace(chk, why=f"{chk.why} ({rule})"))
 
 
 def summary(cal, out: Path) -> str:
@@ -151,6 +191,7 @@ def summary(cal, out: Path) -> str:
     return "\n".join([
         f"camera {cal.camera}, backend {cal.backend}: Δ* = {cal.delta:g} ({how}) from {cal.n_pairs} usable pairs",
         eps,
+        *([f"method: {cal.method or 'of the preset'} ({cal.method_why})"] if cal.method_why else []),
         f"pairs ({cal.pair_rule}): {shown}",
         f"→ {out}",
     ])

@@ -25,7 +25,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="change in the demo pair (default added)")
     parser.add_argument("--backend", help="keypoint backend (default: the preset's, xfeat-lighterglue)")
     parser.add_argument("--preset", default="default", help="pipeline preset: default | homography | paper")
-    parser.add_argument("--calibration", metavar="FILE", help="calibration JSON from `fleetwatch calibrate` (sets Δ)")
+    parser.add_argument("--calibration", metavar="FILE",
+                        help="calibration JSON from `fleetwatch calibrate` (sets Δ, eps and the comparison method)")
     parser.add_argument("--delta", type=float, help="match threshold Δ (overrides the calibration)")
     parser.add_argument("--weights", metavar="DIR",
                         help="folder with superpoint_v1.pth and superglue_{indoor,outdoor}.pth (backend "
@@ -75,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.ref or not args.query:
         return _fail("need REF and QUERY images (or --demo DIR)")
     conf: dict = {}
+    method = ""  # the camera's comparison method from its calibration (detector.calibrate.check_method)
     if args.calibration:
         try:
             cal = load_calibration(args.calibration)
@@ -83,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         conf["delta"] = cal.delta
         if cal.eps is not None:
             conf["eps"] = cal.eps  # the camera's DBSCAN eps, calibrated once (calibration version ≥ 2)
+        method = cal.method  # version ≥ 3; "" = the preset's own (the paper preset never switches)
         if args.backend is None:
             args.backend = cal.backend
         elif args.backend != cal.backend:
@@ -110,8 +113,11 @@ def run(args: argparse.Namespace) -> int:
         pipe = Pipeline(preset=args.preset, conf=conf or None, backend=args.backend)
     except (ConfigError, FeatureError) as e:
         return _fail(f"configuration error: {e}")
-    report, trace = pipe.compare_traced(images[0], images[1])
+    report, trace = pipe.compare_traced(images[0], images[1], method=method or None)
     print(f"components: {pipe.components}", file=sys.stderr if args.json else sys.stdout)
+    if method and pipe.conf["method"] == "parallax":
+        print(f"method: {method} (the camera's calibration {args.calibration})",
+              file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(msgspec.json.format(report.to_json(), indent=2).decode())
     elif report.status == "ok":

@@ -303,6 +303,35 @@ def test_synthetic_shift_is_exact():
         synthetic_shift(img, 40)
 
 
+def test_cli_calibrate_chooses_the_method_as_the_store_does_and_detect_uses_it(tmp_path, frames, capsys):
+    """`fleetwatch calibrate` runs the store's method check on the clean frames, and `fleetwatch detect
+    --calibration` compares by its outcome: one camera gets one method whichever way it is calibrated."""
+    from fleetwatch.cli import main
+
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(d / f"{i:03d}.png"), f)
+    out = tmp_path / "cal.json"
+    args = ["calibrate", str(d), "--camera", "front", "--backend", "sift", "--out", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    cal = load_calibration(out)
+    # a planar scene slid sideways: the homography method stays quiet over its 4 consecutive pairs
+    assert cal.method == "homography" and cal.method_pairs == 4 and cal.method_false <= METHOD_MAX_FALSE
+    assert "consecutive files of the folder 'frames'" in cal.method_why
+    assert "method: homography (the homography method reported" in printed
+    assert main(["detect", str(d / "000.png"), str(d / "002.png"), "--calibration", str(out)]) == 0
+    assert f"method: homography (the camera's calibration {out})" in capsys.readouterr().out
+    # turned off, or a preset whose method is never switched: nothing chosen, nothing printed
+    for extra in (["--no-method-check"], ["--preset", "paper"]):
+        assert main(args + extra) == 0
+        assert "method:" not in capsys.readouterr().out
+        assert load_calibration(out).method == "" and load_calibration(out).method_why == "", extra
+    assert main(args + ["--preset", "fast"]) == 2
+    assert "unknown preset 'fast'" in capsys.readouterr().err
+
+
 def test_cli_calibrate_a_clean_run_chooses_pairs_by_pose(tmp_path, capsys):
     """A run in the dataset format: pairs by the documented rule (here the camera slides sideways)."""
     from test_dataset import make_runs_dataset
