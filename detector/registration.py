@@ -91,10 +91,13 @@ def sample_dense(dense: DenseMap, pts: np.ndarray) -> tuple[np.ndarray, np.ndarr
     grid = np.stack([gx.reshape(1, -1), gy.reshape(1, -1)], -1)[None].astype(np.float32)
     with torch.inference_mode():
         out = F.grid_sample(torch.from_numpy(dense.feats)[None], torch.from_numpy(grid), align_corners=False,
-                            mode="bilinear")[0, :, 0]
-        out = F.normalize(out, dim=0)
+                            mode="bilinear")[0, :, 0].numpy()
+    # what torch.nn.functional.normalize(out, dim=0) computes (x / max(|x|, 1e-12), the norm summed over C in
+    # order): on one core torch's strided norm over C cost more than the sampling, NumPy's is ~10× cheaper
+    norm = np.sqrt(np.einsum("cn,cn->n", out, out))
+    out /= np.maximum(norm, np.float32(1e-12))
     inside = (np.abs(gx) < 1) & (np.abs(gy) < 1)
-    return out.numpy().reshape((dense.feats.shape[0], *shape)), inside
+    return out.reshape((dense.feats.shape[0], *shape)), inside
 
 
 def static_matches(rf: Features, qf: Features, all_matches: Matches, fit: Matches, hmat: np.ndarray,
