@@ -32,7 +32,7 @@ from fleet.dataset import load_dataset  # noqa: E402
 from fleet.geometry import box_iou  # noqa: E402
 
 RELAXED = {"min_unmatched": 0, "margin": 0, "ratio": 0, "min_change": 0, "max_ncc": 1.1, "min_descriptor": 0,
-           "min_context": 0}
+           "min_context": 0, "measure_all": 1}
 CUES = ("keypoints", "change", "ncc", "descriptor", "context")
 
 

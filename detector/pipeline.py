@@ -281,11 +281,14 @@ def _rescaled(f: Features, size: tuple[int, int]) -> Features:
 
 
 def _digest(image: np.ndarray) -> bytes:
-    """Content key of an image (the dense-map cache's)."""
-    import hashlib
+    """Content key of an image (the dense-map cache's: the last few images of one process). CRC-32 and
+    Adler-32 of the pixels with the shape: 64 bits tell four cached frames apart, at a third of BLAKE2's cost
+    (~1 against ~3 ms per 640×480 frame on one core; a comparison keys up to four images)."""
+    import zlib
 
-    return hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest() + bytes(str(image.shape),
-                                                                                            "ascii")
+    data = np.ascontiguousarray(image).data
+    return zlib.crc32(data).to_bytes(4, "little") + zlib.adler32(data).to_bytes(4, "little") + bytes(
+        f"{image.shape}{image.dtype}", "ascii")
 
 
 class Pipeline:

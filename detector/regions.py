@@ -78,6 +78,9 @@ DEFAULT_CONF: dict[str, Any] = {
     "min_context": 0.2,  # share of the reference's keypoints around the box that are static matches
     "votes": 3,  # of the available soft cues (change, NCC, descriptor) this many must pass (all when fewer)
     "nms_overlap": 0.3,  # share of the smaller box two regions may overlap before one is dropped
+    # 1: measure every cue on every proposal (benchmarks/proposal_cues.py); 0: a proposal that fails the
+    # keypoint rule or the context is not measured further (the verdict is the same, at less cost)
+    "measure_all": 0,
 }
 
 
@@ -100,7 +103,6 @@ class Proposal:
 def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: float) -> list[Proposal]:
     """Watershed basins of the smoothed change map grown from its h-maxima (see the module docstring)."""
     from scipy import ndimage as ndi
-    from skimage.morphology import h_maxima
     from skimage.segmentation import watershed
 
     f = np.where(valid, change, 0).astype(np.float32)
@@ -127,6 +129,25 @@ def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: flo
         mask[sl] = sub
         out.append(Proposal(mask, box, float(change[mask].mean())))
     return out
+
+
+def h_maxima(img: np.ndarray, h: int) -> np.ndarray:
+    """uint8 mask of the maxima of the uint8 ``img`` at least ``h`` high: ``skimage.morphology.h_maxima``'s
+    result (reconstruction by dilation of ``img − h`` under ``img``, 8-connected; the residue ≥ h).
+
+    Why not skimage's: the reconstruction is the unique fixpoint of "dilate, then clip under ``img``", so
+    iterating OpenCV's 3 × 3 dilation gives the same mask bit for bit; on the change maps of real revisits it
+    took ~9 ms against skimage's ~46 ms (its general n-D algorithm sorts every pixel) on one core."""
+    if h > int(img.max()) - int(img.min()):
+        return np.zeros(img.shape, np.uint8)
+    kernel = np.ones((3, 3), np.uint8)
+    rec = cv2.subtract(img, np.full_like(img, h))  # saturating, as skimage's integer path
+    while True:
+        nxt = cv2.min(cv2.dilate(rec, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0), img)
+        if np.array_equal(nxt, rec):
+            break
+        rec = nxt
+    return ((img.astype(np.int16) - rec) >= h).astype(np.uint8)
 
 
 def _in_box(pts: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
@@ -178,6 +199,9 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         p.context = context_share(r_kp, r_matched, full)
         if p.context < c["min_context"]:
             fails.append(f"surroundings not seen by the reference ({p.context:.2f} matched)")
+        if fails and not c["measure_all"]:  # rejected whatever the soft cues say
+            p.why = "; ".join(fails)
+            continue
         if p.change < c["min_change"]:
             soft.append(f"mean change {p.change:.2f}")
         a, b = best_ncc(q_grey, r_grey, p.box, search), best_ncc(r_grey, q_grey, p.box, search)

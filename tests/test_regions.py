@@ -9,7 +9,7 @@ import pytest
 
 from detector.features import Features, Matches
 from detector.pipeline import Pipeline
-from detector.regions import DEFAULT_CONF, Proposal, best_ncc, context_share, propose, suppress, verify
+from detector.regions import DEFAULT_CONF, Proposal, best_ncc, context_share, h_maxima, propose, suppress, verify
 from detector.registration import register, static_matches
 from fleet.conf import ConfigError
 
@@ -133,6 +133,23 @@ def test_the_keypoint_rule_scales_with_the_box():
     large = one(117, 44)  # a TUM change-free pair's false region: margin 73, ratio 2.7
     assert large.n_unmatched - large.n_matched >= DEFAULT_CONF["margin"]
     assert large.why.startswith("keypoints: 117 unmatched, 44 matched")
+
+
+def test_h_maxima_is_skimages_bit_for_bit():
+    """The proposals' seeds: the OpenCV reconstruction gives skimage's h-maxima exactly (plateaus, maxima at
+    the border, nested peaks, a flat image, h above the range)."""
+    from skimage.morphology import h_maxima as sk_h_maxima
+
+    rng = np.random.default_rng(3)
+    smooth = cv2.GaussianBlur(rng.random((120, 160)).astype(np.float32), (0, 0), 4)
+    smooth = cv2.normalize(smooth, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    plateaus = np.zeros((60, 80), np.uint8)
+    plateaus[5:15, 5:20], plateaus[0:10, 60:80], plateaus[30:50, 30:50], plateaus[38:42, 38:42] = 90, 200, 120, 160
+    noisy = rng.integers(0, 256, (50, 70), dtype=np.uint8)
+    for img in (smooth, plateaus, noisy, np.full((20, 20), 7, np.uint8)):
+        for h in (1, 10, 26, 60, 255):
+            assert np.array_equal(h_maxima(img, h), sk_h_maxima(img, h)), (img.shape, h)
+    assert h_maxima(plateaus, 26).sum() > 0
 
 
 def test_suppress_keeps_the_most_changed_of_overlapping_regions():
