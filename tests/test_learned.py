@@ -78,7 +78,7 @@ def shift_errors(ref: Features, query: Features, m) -> np.ndarray:
 
 
 _cache: dict[str, learned._LightGlueBackend] = {}
-TEST_CONF = {"max_keypoints": 512}  # the defaults' 1024 work the same, at twice the time
+TEST_CONF = {"max_keypoints": 512}  # XFeat's default; the other backends' 1024 work the same, at twice the time
 
 
 def backend(name: str) -> learned._LightGlueBackend:
