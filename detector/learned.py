@@ -317,11 +317,12 @@ class XFeatLighterGlue(_LightGlueBackend):
 
     name = "xfeat-lighterglue"
     default_conf: ClassVar[dict[str, Any]] = {
-        # XFeat top_k: the strongest keypoints kept. 512, not 1024: the weaker half lies where XFeat finds
-        # little to describe (dark floors, plain walls), is statically matched a third less often on change-free
-        # content (dev set 27 % against 40 % for the strongest 512, TUM pairs 34 % against 46 %), so as
-        # "unmatched" it is noise; with 512, precision rose on the real dev set, the simulator and the TUM pairs
-        # at F1 within 0.02, and LighterGlue (attention over all points) costs less than half (BENCHMARKS.md)
+        # XFeat top_k: the strongest keypoints kept. 512, not 1024: the weaker half is statically matched a
+        # third less often on unchanged content (dev set 27 % against 40 % for the strongest 512, TUM pairs 34 %
+        # against 46 %, benchmarks/keypoint_strength.py), so as "unmatched" it is mostly noise. With 512, false
+        # regions fell on the TUM change-free pairs (0.47 → 0.29 per pair) and the simulator (1.02 → 0.68 per
+        # frame) at F1 within 0.02 on the dev set and the simulator, and LighterGlue (attention over all
+        # points) costs less than half (BENCHMARKS.md, "512 keypoints per image")
         "max_keypoints": 512,
         "detection_threshold": 0.05,  # keypoint heatmap value a keypoint must exceed
         "resize": BACKENDS[name].input_size,  # longest side the network sees, in px (only shrinks); 0 = native size
