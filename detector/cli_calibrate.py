@@ -13,7 +13,8 @@ frames (``detector.calibrate.check_method``: the homography method where it repo
 ``METHOD_MAX_FALSE`` regions per clean pair, else the preset's): a run's pairs a revisit's baseline apart
 by pose (``method_pairs``), a folder's consecutive files, a pairs file's pairs. ``fleetwatch detect
 --calibration`` then compares by that method, so the CLI and the fleet decide the same way for one camera;
-``--no-method-check`` skips it (the ``paper`` preset never switches, so it is never checked).
+``--no-method-check`` skips it (only the parallax method is ever switched, so ``homography`` and ``paper`` are
+not checked).
 Writes the calibration JSON (``--out``) and, with ``--plot``, the paper's figure; prints Δ*, eps, the
 method and the pairs used. Exit codes: 0 calibrated (also with a documented fallback), 2 bad input or
 configuration.

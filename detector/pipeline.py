@@ -282,8 +282,8 @@ def _rescaled(f: Features, size: tuple[int, int]) -> Features:
 
 def _digest(image: np.ndarray) -> bytes:
     """Content key of an image (the dense-map cache's: the last few images of one process). CRC-32 and
-    Adler-32 of the pixels with the shape: 64 bits tell four cached frames apart, at a third of BLAKE2's cost
-    (~1 against ~3 ms per 640×480 frame on one core; a comparison keys up to four images)."""
+    Adler-32 of the pixels with the shape: 64 bits tell four cached frames apart, at half of BLAKE2's cost
+    (0.8 against 1.8 ms per 640×480 frame, ``benchmarks/bench_exact.py``; a comparison keys up to four images)."""
     import zlib
 
     data = np.ascontiguousarray(image).data

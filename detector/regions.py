@@ -137,7 +137,8 @@ def h_maxima(img: np.ndarray, h: int) -> np.ndarray:
 
     Why not skimage's: the reconstruction is the unique fixpoint of "dilate, then clip under ``img``", so
     iterating OpenCV's 3 × 3 dilation gives the same mask bit for bit; on the change maps of real revisits it
-    took ~9 ms against skimage's ~46 ms (its general n-D algorithm sorts every pixel) on one core."""
+    took 7.9 ms against skimage's 38.0 ms (its general n-D algorithm sorts every pixel) on one core
+    (``benchmarks/bench_exact.py``)."""
     if h > int(img.max()) - int(img.min()):
         return np.zeros(img.shape, np.uint8)
     kernel = np.ones((3, 3), np.uint8)

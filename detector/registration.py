@@ -93,7 +93,7 @@ def sample_dense(dense: DenseMap, pts: np.ndarray) -> tuple[np.ndarray, np.ndarr
         out = F.grid_sample(torch.from_numpy(dense.feats)[None], torch.from_numpy(grid), align_corners=False,
                             mode="bilinear")[0, :, 0].numpy()
     # what torch.nn.functional.normalize(out, dim=0) computes (x / max(|x|, 1e-12), the norm summed over C in
-    # order): on one core torch's strided norm over C cost more than the sampling, NumPy's is ~10× cheaper
+    # order): on one core torch's strided norm over C cost 21 ms a call, NumPy's 6 (benchmarks/bench_exact.py)
     norm = np.sqrt(np.einsum("cn,cn->n", out, out))
     out /= np.maximum(norm, np.float32(1e-12))
     inside = (np.abs(gx) < 1) & (np.abs(gy) < 1)

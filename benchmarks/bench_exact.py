@@ -1,0 +1,122 @@
+"""Output-preserving rewrites of three hot spots, each against what it replaced (a benchmark, not a test).
+
+    python benchmarks/bench_exact.py ../shared/data/obchange_livingarea [--frames 12] [--rounds 5]
+
+On the first ``--frames`` comparisons of the dataset (reference by pose, the default pipeline, one thread)
+it records the inputs of the three rewritten steps and times both versions on them (CPU time, median):
+
+- the registration's normalisation of its sampled dense descriptors: ``torch.nn.functional.normalize``
+  along the channel axis against NumPy's sum of squares (``detector.registration.sample_dense``);
+- the proposals' h-maxima: ``skimage.morphology.h_maxima`` against iterated OpenCV dilation
+  (``detector.regions.h_maxima``);
+- the dense-map cache key of a frame: BLAKE2b against CRC-32 + Adler-32 (``detector.pipeline._digest``).
+
+Each line says whether the two versions gave identical results on every recorded input (bit for bit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def cpu_ms(fn: Callable[[], Any], rounds: int) -> float:
+    times = []
+    for _ in range(rounds):
+        t = time.thread_time()
+        fn()
+        times.append((time.thread_time() - t) * 1e3)
+    return statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--rounds", type=int, default=5)
+    args = ap.parse_args(argv)
+    import cv2
+    import torch
+    import torch.nn.functional as F
+    from skimage.morphology import h_maxima as sk_h_maxima
+
+    import detector.regions as regions
+    from detector.evaluate import build_jobs, default_conf
+    from detector.pipeline import Pipeline, _digest
+    from fleet.dataset import load_dataset
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    samples: list[np.ndarray] = []  # grid_sample outputs [C x N] before normalisation
+    peaks_in: list[tuple[np.ndarray, int]] = []
+    frames: list[np.ndarray] = []
+    grid_sample = F.grid_sample
+    ours_h_maxima = regions.h_maxima
+
+    def spy_grid_sample(*a: Any, **k: Any) -> Any:
+        out = grid_sample(*a, **k)
+        samples.append(out[0, :, 0].numpy().copy())
+        return out
+
+    def spy_h_maxima(img: np.ndarray, h: int) -> np.ndarray:
+        peaks_in.append((img.copy(), h))
+        return ours_h_maxima(img, h)
+
+    pipe = Pipeline("default")
+    jobs, _, _ = build_jobs(load_dataset(args.dataset), dict(default_conf))
+    jobs = [j for j in jobs if j.load_ref is not None][: args.frames]
+    F.grid_sample, regions.h_maxima = spy_grid_sample, spy_h_maxima
+    try:
+        for job in jobs:
+            query = job.load_query()
+            frames.append(query)
+            pipe.compare(job.load_ref(), query)
+    finally:
+        F.grid_sample, regions.h_maxima = grid_sample, ours_h_maxima
+    samples = [s for s in samples if s.shape[1] > 10_000]  # the registration's, not XFeat's keypoint sampling
+
+    def torch_norm(x: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return F.normalize(torch.from_numpy(x), dim=0).numpy()
+
+    def numpy_norm(x: np.ndarray) -> np.ndarray:
+        y = x.copy()
+        y /= np.maximum(np.sqrt(np.einsum("cn,cn->n", y, y)), np.float32(1e-12))
+        return y
+
+    rows = [
+        ("normalise the sampled dense descriptors (per call)", samples,
+         lambda x: torch_norm(x), lambda x: numpy_norm(x)),
+        ("h-maxima of the change map (per frame)", peaks_in,
+         lambda a: sk_h_maxima(a[0], a[1]), lambda a: ours_h_maxima(a[0], a[1])),
+        ("dense-cache key of a 640×480 frame (per image)", frames,
+         lambda x: hashlib.blake2b(np.ascontiguousarray(x).data, digest_size=16).digest(), lambda x: _digest(x)),
+    ]
+    print(f"`python benchmarks/bench_exact.py {args.dataset} --frames {len(jobs)} --rounds {args.rounds}`: "
+          f"{len(jobs)} comparisons, one thread, CPU ms (median over inputs of each input's median)\n")
+    print("| step | inputs | before | now | identical |")
+    print("|---|---|---|---|---|")
+    for name, inputs, before, now in rows:
+        if not inputs:
+            print(f"| {name} | 0 | – | – | – |")
+            continue
+        t_before = statistics.median(cpu_ms(lambda x=x, f=before: f(x), args.rounds) for x in inputs)
+        t_now = statistics.median(cpu_ms(lambda x=x, f=now: f(x), args.rounds) for x in inputs)
+        same = "–" if "key" in name else ("yes" if all(np.array_equal(before(x), now(x)) for x in inputs) else "NO")
+        print(f"| {name} | {len(inputs)} | {t_before:.1f} ms | {t_now:.1f} ms | {same} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
