@@ -42,6 +42,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's code, not the fleetwatch the venv has installed
+
 IMAGES = ("astronaut", "coffee", "chelsea", "rocket")
 BACKENDS = ("sift", "orb", "akaze", "xfeat-lighterglue", "aliked-lightglue", "disk-lightglue", "paper")
 CLASSICAL = ("sift", "orb", "akaze")

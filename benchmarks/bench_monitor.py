@@ -21,6 +21,7 @@ import multiprocessing as mp
 import os
 import signal
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -28,10 +29,13 @@ from pathlib import Path
 
 import msgspec
 
-from fleet import bus, keys, messages
-from fleet.config import BusConf, CameraConf, FleetConfig, MonitorConf, RobotConf
-from monitor import server
-from monitor import synthetic as syn
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's code, not the fleetwatch the venv has installed
+
+from fleet import bus, keys, messages  # noqa: E402
+from fleet.config import BusConf, CameraConf, FleetConfig, MonitorConf, RobotConf  # noqa: E402
+from monitor import server  # noqa: E402
+from monitor import synthetic as syn  # noqa: E402
 
 SITE = "bench"
 CLK = os.sysconf("SC_CLK_TCK")

@@ -12,15 +12,20 @@ the knee recomputed on each frame from the query's own unmatched points (the old
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from detector.calibrate import calibrate, dbscan_eps
-from detector.homography import dbscan as _dbscan
-from detector.pipeline import Pipeline
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's code, not the fleetwatch the venv has installed
+
+from detector.calibrate import calibrate, dbscan_eps  # noqa: E402
+from detector.homography import dbscan as _dbscan  # noqa: E402
+from detector.pipeline import Pipeline  # noqa: E402
 
 
 def main() -> None:

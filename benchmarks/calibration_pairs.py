@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -31,7 +32,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from detector.calibrate import (
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's code, not the fleetwatch the venv has installed
+
+from detector.calibrate import (  # noqa: E402
     DELTAS,
     SHIFTS_PX,
     curve_shape,
@@ -40,8 +44,8 @@ from detector.calibrate import (
     shift_pairs_by_pose,
     synthetic_shift,
 )
-from detector.features import get_backend
-from detector.pipeline import read_image
+from detector.features import get_backend  # noqa: E402
+from detector.pipeline import read_image  # noqa: E402
 
 
 def real_truth(ref, query, matches) -> np.ndarray:
