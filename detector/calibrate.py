@@ -271,6 +271,28 @@ def check_method(compare: Callable[[Any, Any], Any], pairs: Iterable[tuple[Any, 
                                     f"{n} (> {max_false:g}): the preset's method")
 
 
+def switches_method(pipeline: Any) -> bool:
+    """Whether ``pipeline``'s method is one the check may switch: only the parallax method (the default
+    preset's); the homography method has nothing to switch to and the ``paper`` preset stays the paper's."""
+    return getattr(pipeline, "conf", {}).get("method") == "parallax"
+
+
+def check_camera_method(pipeline: Any, pairs: Sequence[tuple[Any, Any]], rule: str,
+                        load: Callable[[Any], tuple[Any, Any]], delta: float, eps: float | None,
+                        workers: int = 1) -> MethodCheck:
+    """``check_method`` for a camera, as the store, ``fleetwatch eval`` and ``fleetwatch calibrate`` run it:
+    ``pairs`` of clean frames (``method_pairs``, chosen by ``rule``, named in ``why``), each member turned
+    into (image, features) by ``load``, compared by ``pipeline``'s homography method at the camera's Δ and
+    eps, as its frames will be."""
+
+    def compare(a: Any, b: Any) -> Any:
+        (ia, fa), (ib, fb) = load(a), load(b)
+        return pipeline.compare(ia, ib, fa, fb, delta=delta, eps=eps, method="homography")
+
+    chk = check_method(compare, pairs, workers=workers)
+    return msgspec.structs.replace(chk, why=f"{chk.why} ({rule})")
+
+
 def method_pairs(poses: Sequence[Any], n: int, usable: Sequence[bool] | None = None,
                  groups: Sequence[Any] | None = None) -> tuple[list[tuple[int, int]], str]:
     """The method check's clean pairs, and how they were chosen: a revisit's baseline, not the frame rate's.

@@ -102,7 +102,15 @@ def _listed_pairs(src: Path) -> tuple[list[tuple[Path, Path]], str]:
 def run(args: argparse.Namespace) -> int:
     import warnings
 
-    from detector.calibrate import CalibrationError, calibrate, plot_calibration, save_calibration
+    from detector.calibrate import (
+        CalibrationError,
+        calibrate,
+        check_camera_method,
+        plot_calibration,
+        save_calibration,
+        switches_method,
+        with_method,
+    )
     from detector.features import FeatureError
     from detector.pipeline import PRESETS, Pipeline, read_image
     from fleet.conf import ConfigError
@@ -115,8 +123,6 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"unknown preset {args.preset!r} (one of {', '.join(PRESETS)})")
     try:
         pairs, rule = list_pairs(args.frames, args.max_pairs)
-        check = not args.no_method_check and PRESETS[args.preset].get("method") == "parallax"
-        mpairs, mrule = list_pairs(args.frames, args.method_pairs, for_method=True) if check else ([], "")
     except ValueError as e:
         return fail(str(e))
     try:  # the pipeline's own backend: Δ is calibrated on what the comparisons will run
@@ -125,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"backend {args.backend!r} is not available here: {e}")
     except (ConfigError, FeatureError) as e:
         return fail(f"configuration error: {e}")
+    check = not args.no_method_check and switches_method(pipe)
+    mpairs, mrule = list_pairs(args.frames, args.method_pairs, for_method=True) if check else ([], "")
     backend = pipe.backend
     cache: dict[Path, tuple[object, object]] = {}
 
@@ -152,8 +160,8 @@ def run(args: argparse.Namespace) -> int:
         return fail(str(e))
     for w in caught:
         print(f"fleetwatch calibrate: warning: {w.message}", file=sys.stderr)
-    if check:
-        cal = _with_method(pipe, cal, mpairs, mrule, loaded)
+    if check:  # as the store does at its first start
+        cal = with_method(cal, check_camera_method(pipe, mpairs, mrule, loaded, cal.delta, cal.eps))
     out = Path(args.out or f"calibration-{args.camera}.json")
     try:
         save_calibration(cal, out)
@@ -163,21 +171,6 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"cannot write {e.filename}: {e.strerror}")
     print(summary(cal, out))
     return 0
-
-
-def _with_method(pipe, cal, pairs: list[tuple[Path, Path]], rule: str, loaded):
-    """``cal`` with the camera's method chosen on ``pairs`` as the store chooses it (``check_method``; a pair
-    whose frame does not read is skipped with a warning naming it, as there)."""
-    import msgspec
-
-    from detector.calibrate import check_method, with_method
-
-    def compare(a: Path, b: Path):
-        (ia, fa), (ib, fb) = loaded(a), loaded(b)
-        return pipe.compare(ia, ib, fa, fb, delta=cal.delta, eps=cal.eps, method="homography")
-
-    chk = check_method(compare, pairs)
-    return with_method(cal, msgspec.structs.replace(chk, why=f"{chk.why} ({rule})"))
 
 
 def summary(cal, out: Path) -> str:

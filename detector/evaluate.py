@@ -238,7 +238,7 @@ def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
     from the same pairs); a failed calibration falls back to the backend's default Δ and the reference
     frame's k-distance knee for eps. The method check (``detector.calibrate.check_method``) runs for a
     pipeline whose method is ``parallax`` when ``conf["method_check"]`` is on, on the same pairs at that Δ."""
-    from detector.calibrate import CalibrationError, calibrate, check_method
+    from detector.calibrate import CalibrationError, calibrate, check_camera_method, switches_method
 
     pairs, where, names = calibration_pairs(ds, conf)
 
@@ -274,17 +274,11 @@ def self_calibrate(pipeline: Any, ds: Dataset, conf: dict[str, Any],
            "eps_per_image": cal.eps_per_image, "method": "",
            "method_source": "not checked (method check off)" if not conf["method_check"] else
            "not checked: only the parallax method (preset default) is switched"}
-    if conf["method_check"] and getattr(pipeline, "conf", {}).get("method") == "parallax":
-
-        def compare(a: Any, b: Any) -> Any:
-            (ia, fa), (ib, fb) = cached(*a), cached(*b)
-            return pipeline.compare(ia, ib, ref_feats=fa, query_feats=fb, delta=delta, eps=cal.eps,
-                                    method="homography")  # as the frames will be compared (Δ, eps)
-
+    if conf["method_check"] and switches_method(pipeline):
         mpairs, mrule, _ = calibration_pairs(ds, conf, for_method=True)
-        chk = check_method(compare, mpairs)
+        chk = check_camera_method(pipeline, mpairs, mrule, lambda src: cached(*src), delta, cal.eps)
         out.update(method=chk.method, method_false=chk.false_per_pair, method_pairs=chk.pairs,
-                   method_source=f"{chk.why} ({mrule})")
+                   method_source=chk.why)
     return out
 
 

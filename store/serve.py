@@ -402,14 +402,14 @@ class ReferenceStore:
         if not pairs:
             log.warning("camera %s: no pair of clean-run frames to calibrate Δ from", camera)
             return None
-        from detector.calibrate import calibrate
+        from detector.calibrate import calibrate, switches_method
 
         feats = self.features(name, [f for pair in pairs for f in pair])  # the pipeline's features, cached
         t0 = time.perf_counter()
         cal = calibrate(st.pipeline.backend, list(zip(feats[0::2], feats[1::2], strict=True)), camera=camera,
                         pair_names=[f"{a.keyframe_id} → {b.keyframe_id}" for a, b in pairs], pair_rule=rule,
                         min_pts=int(getattr(st.pipeline, "conf", {}).get("min_pts", 5)))
-        if self.serve_conf["method_check"] and getattr(st.pipeline, "conf", {}).get("method") == "parallax":
+        if self.serve_conf["method_check"] and switches_method(st.pipeline):
             cal = self._check_method(name, cal, frames)
         log.info("camera %s, backend %s: Δ = %.3f, DBSCAN eps = %.1f px, method %s from %d clean pairs (%s; %.1f s)",
                  camera, name, cal.delta, cal.eps or 0.0, cal.method or "of the preset", len(pairs), rule,
@@ -428,22 +428,18 @@ class ReferenceStore:
         """``cal`` with the camera's method chosen on clean-run keyframes of one robot a revisit's baseline apart
         (``detector.calibrate.method_pairs`` / ``check_method``: the homography method where it stays quiet,
         else the preset's)."""
-        from detector.calibrate import check_method, method_pairs, with_method
+        from detector.calibrate import check_camera_method, method_pairs, with_method
 
         st = self.backend(name)
         idx, rule = method_pairs([f.camera_pose for f in frames], int(self.serve_conf["method_pairs"]),
                                  groups=[f.robot_id for f in frames])
         chosen = [(frames[i], frames[j]) for i, j in idx if frames[j].stamp > frames[i].stamp]
-
-        def compare(a: RefFrame, b: RefFrame) -> Any:
-            fa, fb = self.features(name, [a, b])
-            ia, ib = (images.decode(x.jpeg, "jpeg") for x in (a, b))
-            return st.pipeline.compare(ia, ib, fa, fb, delta=cal.delta, eps=cal.eps, method="homography")
-
         threads = int(self.serve_conf["prepare_threads"]) or _usable_cores()  # as the first start's extraction
-        chk = check_method(compare, chosen, workers=max(1, min(threads, len(chosen))))
-        log.info("camera %s: %s (%s)", cal.camera, chk.why, rule)
-        return with_method(cal, msgspec.structs.replace(chk, why=f"{chk.why} ({rule})"))
+        chk = check_camera_method(st.pipeline, chosen, rule,
+                                  lambda f: (images.decode(f.jpeg, "jpeg"), self.features(name, [f])[0]),
+                                  cal.delta, cal.eps, workers=max(1, min(threads, len(chosen))))
+        log.info("camera %s: %s", cal.camera, chk.why)
+        return with_method(cal, chk)
 
     def _calibration_pairs(self, frames: list[RefFrame]) -> tuple[list[tuple[RefFrame, RefFrame]], str]:
         """Clean pairs of one camera by ``detector.calibrate.choose_pairs`` (sideways / yaw by pose, else
