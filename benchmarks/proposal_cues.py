@@ -32,8 +32,8 @@ from fleet.dataset import load_dataset  # noqa: E402
 from fleet.geometry import box_iou  # noqa: E402
 
 RELAXED = {"min_unmatched": 0, "margin": 0, "ratio": 0, "min_change": 0, "max_ncc": 1.1, "min_descriptor": 0,
-           "min_context": 0, "measure_all": 1}
-CUES = ("keypoints", "change", "ncc", "descriptor", "context")
+           "min_context": 0, "max_parallax": 0, "measure_all": 1}
+CUES = ("keypoints", "change", "ncc", "descriptor", "context", "parallax")
 
 
 def digest(img: np.ndarray) -> str:
@@ -52,7 +52,8 @@ class Recording(Pipeline):
         s = 1.0 / float(self.conf["photometric"]["scale"])
         self.seen[(digest(np.asarray(query_image)), digest(np.asarray(ref_image)))] = [
             {"box": [v * s for v in p.box], "n_unmatched": p.n_unmatched, "n_matched": p.n_matched,
-             "change": p.change, "ncc": p.ncc, "descriptor": p.descriptor, "context": p.context}
+             "change": p.change, "ncc": p.ncc, "descriptor": p.descriptor, "context": p.context,
+             "parallax": p.parallax}
             for p in trace.proposals]
         return report
 
@@ -71,6 +72,8 @@ def fails(p: dict[str, Any], c: dict[str, Any]) -> tuple[str, ...]:
         out.append("descriptor")
     if p["context"] < c["min_context"]:
         out.append("context")
+    if c["max_parallax"] > 0 and p["parallax"] >= c["max_parallax"]:
+        out.append("parallax")
     return tuple(out)
 
 
@@ -98,7 +101,7 @@ def analyse(path: Path) -> dict[str, Any]:
                 failed[" + ".join(fails(props[i], DEFAULT_CONF)) or "(passes all)"] += 1
         for i, p in enumerate(props):
             into = on_object if len(gt) and iou[i].max() >= 0.3 else other
-            for k in ("n_unmatched", "change", "ncc", "descriptor", "context"):
+            for k in ("n_unmatched", "change", "ncc", "descriptor", "context", "parallax"):
                 if p[k] is not None:
                     into[k].append(float(p[k]))
     b = np.array(best_iou)

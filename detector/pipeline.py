@@ -11,9 +11,10 @@ Three methods (``conf["method"]``, chosen by the presets):
   3. **change evidence** (``detector.evidence``): the lighting-robust photometric change map of the query
      against the reference resampled by that registration; the dense-descriptor evidence of each cell;
   4. **regions** (``detector.regions``): watershed proposals on the change map, each verified by the
-     paper's unmatched-vs-matched keypoint rule, surroundings that the reference sees, the mean change, a
-     two-way "is it anywhere nearby in the other image" NCC test (which also decides added vs missing)
-     and the descriptor evidence; one region per object.
+     paper's unmatched-vs-matched keypoint rule, surroundings that the reference sees, a size beyond what
+     the parallax around it could reveal from behind a nearer surface, the mean change, a two-way "is it
+     anywhere nearby in the other image" NCC test (which also decides added vs missing) and the
+     descriptor evidence; one region per object.
   Δ still decides what "matched" means for fitting the geometry; the region rule counts static matches
   of any confidence (a strict Δ would otherwise turn true matches into unmatched evidence).
 - ``homography`` (preset ``homography``): the first default, kept to measure against — one homography,
@@ -583,7 +584,9 @@ class Pipeline:
         ev = None if reg.cell_evidence is None else np.where(reg.cell_valid, reg.cell_evidence, 0.0)
         grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
-        props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale)
+        sq = q_kp[reg.static.query]  # the static matches' parallax: query position − H(reference position)
+        props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale,
+                       (sq, sq - r_kp[reg.static.ref]))
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
         regions = [Region(kind=k.kind, source="change", bbox=scaled_box(k.mask, scale, scale, query.shape),

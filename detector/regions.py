@@ -38,7 +38,18 @@ the background between them joins into frame-sized components, and cutting them 
      beyond its field of view, behind a foreground edge at a large baseline — has surroundings that
      find none, and a change cannot be told there from "not seen". On the TUM change-free pairs this
      test removes half of the false regions that pass every other cue (BENCHMARKS.md);
-   the keypoint rule and the context always, and ``votes`` of the other (soft) cues must hold.
+   - **it is not background that the other view's foreground hid** (disocclusion): when the camera
+     moves, content behind a nearer surface is revealed (or covered) over a strip as wide as the difference
+     in parallax between the two depths, and that strip is new to one view by every other cue. The spread
+     of parallax among the static matches around the box (their offsets from the homography, 10th to 90th
+     percentile, in the same ring as the context) is that difference where a depth edge passes nearby;
+     a proposal no wider than ``max_parallax`` times it along that direction can be such a strip and is
+     not reported. A new object on a surface is larger than the parallax around it at a revisit's
+     baseline (a few px to a few tens); a view that moved a metre round a desk reveals strips of a hundred.
+     On the TUM change-free pairs it removed 7 of 22 false regions and no true region of the dev set
+     (BENCHMARKS.md, "Background revealed by parallax");
+   the keypoint rule, the context and the parallax test always, and ``votes`` of the other (soft) cues
+   must hold.
    Each cue alone separates true from false proposals only partly (the keypoint rule best); requiring all
    of them is what brings the false regions down (``votes`` 3 against 2 in BENCHMARKS.md). The
    thresholds are absolute and were chosen on real imagery; on the simulator and on generated pairs the
@@ -74,12 +85,17 @@ DEFAULT_CONF: dict[str, Any] = {
     "min_change": 0.7,  # mean photometric change inside
     "max_ncc": 0.6,  # best NCC of the box's content within ±search px of the other image, both ways
     "search": 32,  # px (full resolution) searched for the content's counterpart
-    "min_descriptor": 0.6,  # peak dense-descriptor evidence in the box (when the backend has a dense map)
+    # peak dense-descriptor evidence in the box (when the backend has a dense map); 0.6 at 1024 keypoints,
+    # 0.55 since 512 (with the parallax test): BENCHMARKS.md, "Background revealed by parallax"
+    "min_descriptor": 0.55,
     "min_context": 0.2,  # share of the reference's keypoints around the box that are static matches
+    # a box no wider than this times the spread of parallax around it (along it) may be revealed
+    # background (disocclusion); 0 = test off
+    "max_parallax": 1.0,
     "votes": 3,  # of the available soft cues (change, NCC, descriptor) this many must pass (all when fewer)
     "nms_overlap": 0.3,  # share of the smaller box two regions may overlap before one is dropped
     # 1: measure every cue on every proposal (benchmarks/proposal_cues.py); 0: a proposal that fails the
-    # keypoint rule or the context is not measured further (the verdict is the same, at less cost)
+    # keypoint rule, the context or the parallax test is not measured further (the verdict is the same, at less cost)
     "measure_all": 0,
 }
 
@@ -97,6 +113,7 @@ class Proposal:
     ncc: float = 1.0
     descriptor: float | None = None
     context: float = 1.0  # share of the reference's keypoints around the box that are static matches
+    parallax: float = 0.0  # spread of parallax around the box ÷ the box's extent along it
     why: str = ""  # the first test it failed ("" = kept)
 
 
@@ -170,19 +187,47 @@ def best_ncc(a: np.ndarray, b: np.ndarray, box: tuple[int, int, int, int], searc
     return float(cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED).max())
 
 
+def _around(box: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """``box`` grown on every side by its larger side, at least 16 px: where its surroundings are looked at."""
+    e = max(16.0, box[2] - box[0], box[3] - box[1])
+    return box[0] - e, box[1] - e, box[2] + e, box[3] + e
+
+
 def context_share(r_kp: np.ndarray, r_matched: np.ndarray, box: tuple[float, float, float, float]) -> float:
     """Share of the reference's keypoints in a ring around ``box`` (full px, query frame) that are static
     matches; the ring is as wide as the box's larger side, at least 16 px. No keypoint there: 0."""
-    e = max(16.0, box[2] - box[0], box[3] - box[1])
-    ring = _in_box(r_kp, (box[0] - e, box[1] - e, box[2] + e, box[3] + e)) & ~_in_box(r_kp, box)
+    ring = _in_box(r_kp, _around(box)) & ~_in_box(r_kp, box)
     n = int(ring.sum())
     return float((ring & r_matched).sum()) / n if n else 0.0
 
 
+def parallax_ratio(pts: np.ndarray, offsets: np.ndarray, box: tuple[float, float, float, float]) -> float:
+    """How wide a strip the parallax around ``box`` could reveal, as a share of the box's width along it.
+
+    ``pts``: the static matches' query positions, ``offsets``: their parallax (query position − the
+    homography's image of the reference position), full px. The spread is the distance between the 10th
+    and 90th percentile offsets (per axis) of the matches in the box and its surroundings (as
+    ``context_share``); fewer than 4 there: 0 (nothing says a depth edge is near)."""
+    sel = _in_box(pts, _around(box))
+    if int(sel.sum()) < 4:
+        return 0.0
+    lo, hi = np.percentile(offsets[sel], [10, 90], axis=0)
+    d = hi - lo
+    spread = float(np.hypot(d[0], d[1]))
+    if spread == 0.0:
+        return 0.0
+    extent = (abs(d[0]) * (box[2] - box[0]) + abs(d[1]) * (box[3] - box[1])) / spread
+    return spread / max(extent, 1.0)
+
+
 def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.ndarray, r_grey: np.ndarray,
            q_kp: np.ndarray, q_matched: np.ndarray, r_kp: np.ndarray, r_matched: np.ndarray,
-           cell_evidence: np.ndarray | None, cell_scale: tuple[float, float]) -> list[Proposal]:
-    """Measure every cue on each proposal and set ``why`` to the tests it fails (see the docstring)."""
+           cell_evidence: np.ndarray | None, cell_scale: tuple[float, float],
+           parallax: tuple[np.ndarray, np.ndarray] | None = None) -> list[Proposal]:
+    """Measure every cue on each proposal and set ``why`` to the tests it fails (see the docstring).
+
+    ``parallax``: the static matches' query positions and parallax offsets (``parallax_ratio``); None
+    leaves the parallax test out."""
     search = max(1, int(round(c["search"] * scale)))
     for p in props:
         full = tuple(v / scale for v in p.box)
@@ -200,6 +245,10 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         p.context = context_share(r_kp, r_matched, full)
         if p.context < c["min_context"]:
             fails.append(f"surroundings not seen by the reference ({p.context:.2f} matched)")
+        if parallax is not None:
+            p.parallax = parallax_ratio(parallax[0], parallax[1], full)
+            if c["max_parallax"] > 0 and p.parallax >= c["max_parallax"]:
+                fails.append(f"may be background revealed by parallax (spread {p.parallax:.2f}× the box)")
         if fails and not c["measure_all"]:  # rejected whatever the soft cues say
             p.why = "; ".join(fails)
             continue

@@ -9,7 +9,17 @@ import pytest
 
 from detector.features import Features, Matches
 from detector.pipeline import Pipeline
-from detector.regions import DEFAULT_CONF, Proposal, best_ncc, context_share, h_maxima, propose, suppress, verify
+from detector.regions import (
+    DEFAULT_CONF,
+    Proposal,
+    best_ncc,
+    context_share,
+    h_maxima,
+    parallax_ratio,
+    propose,
+    suppress,
+    verify,
+)
 from detector.registration import register, static_matches
 from fleet.conf import ConfigError
 
@@ -106,6 +116,46 @@ def test_a_change_whose_surroundings_the_reference_does_not_see_is_not_reported(
 
     assert one(seen).why == ""
     assert "surroundings not seen" in one(unseen).why
+
+
+def test_a_strip_that_parallax_could_reveal_is_not_reported_and_an_object_beside_it_is():
+    """When the camera moves, background behind a nearer surface is revealed over a strip as wide as the
+    difference in parallax between the two depths: new to the query by every other cue. A box no wider than
+    the spread of parallax around it is such a strip; a new object larger than it is still reported."""
+    rng = np.random.default_rng(7)
+    scale = 0.5
+    # static matches: a foreground post (x < 300) shifted 60 px against the wall behind it, which follows H
+    pts = np.c_[rng.uniform(0, 640, 400), rng.uniform(0, 480, 400)].astype(np.float32)
+    offsets = np.zeros_like(pts)
+    offsets[pts[:, 0] < 300, 0] = 60.0
+    flat = np.zeros_like(pts) + [3.0, 0.0]  # the same scene without a depth edge: one depth, H holds
+
+    strip, obj = (300.0, 200.0, 340.0, 280.0), (300.0, 160.0, 480.0, 320.0)  # 40 px vs 180 px wide
+    assert parallax_ratio(pts, offsets, strip) > 1.0 > parallax_ratio(pts, offsets, obj)
+    assert parallax_ratio(pts, flat, strip) == 0.0
+    assert parallax_ratio(pts[:3], offsets[:3], strip) == 0.0  # nothing says a depth edge is near
+
+    q = np.full((240, 320), 100, np.float32)
+    q[60:180, 140:260] = rng.uniform(0, 255, (120, 120))  # content the reference does not have
+    r = np.full((240, 320), 100, np.float32)
+    r_kp = rng.uniform(0, 640, (600, 2)).astype(np.float32) * [1, 0.75]
+
+    def one(box, off, conf=DEFAULT_CONF):
+        x0, y0, x1, y1 = box
+        q_kp = np.c_[rng.uniform(x0 + 2, x1 - 2, 40), rng.uniform(y0 + 2, y1 - 2, 40)].astype(np.float32)
+        mask = np.zeros((240, 320), bool)
+        sb = tuple(int(v * scale) for v in box)
+        mask[sb[1]:sb[3], sb[0]:sb[2]] = True
+        p = Proposal(mask, sb, 0.9)
+        verify([p], dict(conf), scale, q, r, q_kp, np.zeros(40, bool), r_kp, np.ones(len(r_kp), bool),
+               None, (1, 1), (pts, off))
+        return p
+
+    revealed = one(strip, offsets)
+    assert "revealed by parallax" in revealed.why and revealed.parallax > 1.0
+    assert one(strip, flat).why == ""  # the same strip with no depth edge nearby is a change
+    assert one(obj, offsets).why == ""  # an object wider than the parallax around it is a change
+    assert one(strip, offsets, dict(DEFAULT_CONF, max_parallax=0)).why == ""  # 0: the test is off
 
 
 def test_the_keypoint_rule_scales_with_the_box():
