@@ -53,7 +53,7 @@ class Recording(Pipeline):
         self.seen[(digest(np.asarray(query_image)), digest(np.asarray(ref_image)))] = [
             {"box": [v * s for v in p.box], "n_unmatched": p.n_unmatched, "n_matched": p.n_matched,
              "change": p.change, "ncc": p.ncc, "descriptor": p.descriptor, "context": p.context,
-             "parallax": p.parallax}
+             "parallax": p.parallax, "ring_changed": p.ring_changed}
             for p in trace.proposals]
         return report
 
@@ -70,7 +70,8 @@ def fails(p: dict[str, Any], c: dict[str, Any]) -> tuple[str, ...]:
         out.append("ncc")
     if p["descriptor"] is not None and p["descriptor"] < c["min_descriptor"]:
         out.append("descriptor")
-    if p["context"] < c["min_context"]:
+    seen_densely = 0 < c["max_ring_change"] and p["ring_changed"] <= c["max_ring_change"]
+    if p["context"] < c["min_context"] and not seen_densely:
         out.append("context")
     if c["max_parallax"] > 0 and p["parallax"] >= c["max_parallax"]:
         out.append("parallax")
@@ -101,7 +102,7 @@ def analyse(path: Path) -> dict[str, Any]:
                 failed[" + ".join(fails(props[i], DEFAULT_CONF)) or "(passes all)"] += 1
         for i, p in enumerate(props):
             into = on_object if len(gt) and iou[i].max() >= 0.3 else other
-            for k in ("n_unmatched", "change", "ncc", "descriptor", "context", "parallax"):
+            for k in ("n_unmatched", "change", "ncc", "descriptor", "context", "parallax", "ring_changed"):
                 if p[k] is not None:
                     into[k].append(float(p[k]))
     b = np.array(best_iou)

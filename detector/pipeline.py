@@ -11,10 +11,11 @@ Three methods (``conf["method"]``, chosen by the presets):
   3. **change evidence** (``detector.evidence``): the lighting-robust photometric change map of the query
      against the reference resampled by that registration; the dense-descriptor evidence of each cell;
   4. **regions** (``detector.regions``): watershed proposals on the change map, each verified by the
-     paper's unmatched-vs-matched keypoint rule, surroundings that the reference sees, a size beyond what
-     the parallax around it could reveal from behind a nearer surface, the mean change, a two-way "is it
-     anywhere nearby in the other image" NCC test (which also decides added vs missing) and the
-     descriptor evidence; one region per object.
+     paper's unmatched-vs-matched keypoint rule, surroundings that the reference sees (its keypoints
+     there matched, or the change map quiet around the box), a size beyond what the parallax around it
+     could reveal from behind a nearer surface, the mean change, a two-way "is it anywhere nearby in the
+     other image" NCC test (which also decides added vs missing) and the descriptor evidence; one region
+     per object.
   Δ still decides what "matched" means for fitting the geometry; the region rule counts static matches
   of any confidence (a strict Δ would otherwise turn true matches into unmatched evidence).
 - ``homography`` (preset ``homography``): the first default, kept to measure against — one homography,
@@ -586,7 +587,7 @@ class Pipeline:
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
         sq = q_kp[reg.static.query]  # the static matches' parallax: query position − H(reference position)
         props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale,
-                       (sq, sq - r_kp[reg.static.ref]))
+                       (sq, sq - r_kp[reg.static.ref]), (change, valid))
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
         regions = [Region(kind=k.kind, source="change", bbox=scaled_box(k.mask, scale, scale, query.shape),

@@ -37,7 +37,11 @@ the background between them joins into frame-sized components, and cutting them 
      the reference's features around it find their counterparts; content the reference never saw —
      beyond its field of view, behind a foreground edge at a large baseline — has surroundings that
      find none, and a change cannot be told there from "not seen". On the TUM change-free pairs this
-     test removes half of the false regions that pass every other cue (BENCHMARKS.md);
+     test removes half of the false regions that pass every other cue (BENCHMARKS.md). Where the
+     surroundings hold few repeatable keypoints (a dark floor, a plain table top under another exposure:
+     the reference's keypoints there find no counterpart whatever the scene did), the photometric map
+     says it densely: the surroundings count as seen when at most ``max_ring_change`` of the ring's
+     pixels in the overlap changed (above ``low``, the level at which change can belong to a region);
    - **it is not background that the other view's foreground hid** (disocclusion): when the camera
      moves, content behind a nearer surface is revealed (or covered) over a strip as wide as the difference
      in parallax between the two depths, and that strip is new to one view by every other cue. The spread
@@ -89,6 +93,8 @@ DEFAULT_CONF: dict[str, Any] = {
     # 0.55 since 512 (with the parallax test): BENCHMARKS.md, "Background revealed by parallax"
     "min_descriptor": 0.55,
     "min_context": 0.2,  # share of the reference's keypoints around the box that are static matches
+    # … or at most this share of the ring's pixels changed (above ``low``): seen densely; 0 = keypoints only
+    "max_ring_change": 0.2,
     # a box no wider than this times the spread of parallax around it (along it) may be revealed
     # background (disocclusion); 0 = test off
     "max_parallax": 1.0,
@@ -114,6 +120,7 @@ class Proposal:
     descriptor: float | None = None
     context: float = 1.0  # share of the reference's keypoints around the box that are static matches
     parallax: float = 0.0  # spread of parallax around the box ÷ the box's extent along it
+    ring_changed: float = 1.0  # share of the ring's valid pixels whose change is above ``low``
     why: str = ""  # the first test it failed ("" = kept)
 
 
@@ -201,6 +208,20 @@ def context_share(r_kp: np.ndarray, r_matched: np.ndarray, box: tuple[float, flo
     return float((ring & r_matched).sum()) / n if n else 0.0
 
 
+def ring_changed(change: np.ndarray, valid: np.ndarray, box: tuple[int, int, int, int], low: float,
+                 scale: float) -> float:
+    """Share of the valid pixels in the ring around ``box`` (working scale, as ``context_share``'s ring)
+    whose change exceeds ``low``. No valid pixel there: 1 (nothing says the surroundings were seen)."""
+    h, w = change.shape
+    x0, y0, x1, y1 = (int(round(v)) for v in _around(tuple(v / scale for v in box)))
+    x0, y0, x1, y1 = (max(0, int(x0 * scale)), max(0, int(y0 * scale)), min(w, int(np.ceil(x1 * scale))),
+                      min(h, int(np.ceil(y1 * scale))))
+    ring = valid[y0:y1, x0:x1].copy()
+    ring[box[1] - y0:box[3] - y0, box[0] - x0:box[2] - x0] = False
+    n = int(ring.sum())
+    return float((change[y0:y1, x0:x1][ring] > low).sum()) / n if n else 1.0
+
+
 def parallax_ratio(pts: np.ndarray, offsets: np.ndarray, box: tuple[float, float, float, float]) -> float:
     """How wide a strip the parallax around ``box`` could reveal, as a share of the box's width along it.
 
@@ -223,11 +244,13 @@ def parallax_ratio(pts: np.ndarray, offsets: np.ndarray, box: tuple[float, float
 def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.ndarray, r_grey: np.ndarray,
            q_kp: np.ndarray, q_matched: np.ndarray, r_kp: np.ndarray, r_matched: np.ndarray,
            cell_evidence: np.ndarray | None, cell_scale: tuple[float, float],
-           parallax: tuple[np.ndarray, np.ndarray] | None = None) -> list[Proposal]:
+           parallax: tuple[np.ndarray, np.ndarray] | None = None,
+           change: tuple[np.ndarray, np.ndarray] | None = None) -> list[Proposal]:
     """Measure every cue on each proposal and set ``why`` to the tests it fails (see the docstring).
 
     ``parallax``: the static matches' query positions and parallax offsets (``parallax_ratio``); None
-    leaves the parallax test out."""
+    leaves the parallax test out. ``change``: the change map and where it is valid (working scale), for
+    the surroundings' dense test (``ring_changed``); None: keypoints only."""
     search = max(1, int(round(c["search"] * scale)))
     for p in props:
         full = tuple(v / scale for v in p.box)
@@ -243,8 +266,12 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
                 or p.n_unmatched < c["ratio"] * p.n_matched):
             fails.append(f"keypoints: {p.n_unmatched} unmatched, {p.n_matched} matched")
         p.context = context_share(r_kp, r_matched, full)
-        if p.context < c["min_context"]:
-            fails.append(f"surroundings not seen by the reference ({p.context:.2f} matched)")
+        if change is not None:
+            p.ring_changed = ring_changed(change[0], change[1], p.box, float(c["low"]), scale)
+        seen_densely = 0 < c["max_ring_change"] and p.ring_changed <= c["max_ring_change"]
+        if p.context < c["min_context"] and not seen_densely:
+            fails.append(f"surroundings not seen by the reference ({p.context:.2f} matched, "
+                         f"{p.ring_changed:.0%} changed)")
         if parallax is not None:
             p.parallax = parallax_ratio(parallax[0], parallax[1], full)
             if c["max_parallax"] > 0 and p.parallax >= c["max_parallax"]:

@@ -118,6 +118,37 @@ def test_a_change_whose_surroundings_the_reference_does_not_see_is_not_reported(
     assert "surroundings not seen" in one(unseen).why
 
 
+def test_surroundings_without_repeatable_keypoints_are_seen_when_the_change_map_says_they_did_not_change():
+    """A dark floor or a plain table top under another exposure: the reference's keypoints around a new
+    object find no counterpart whatever the scene did. Where the registered images agree around the box
+    (its ring is unchanged), the surroundings are seen; where the ring changed too, they are not."""
+    rng = np.random.default_rng(4)
+    scale = 0.5
+    q = np.full((240, 320), 100, np.float32)
+    q[100:130, 150:180] = rng.uniform(0, 255, (30, 30))  # a textured new object on a flat surface
+    r = np.full((240, 320), 100, np.float32)
+    q_kp = np.c_[rng.uniform(302, 358, 30), rng.uniform(202, 258, 30)].astype(np.float32)
+    r_kp = rng.uniform(0, 640, (600, 2)).astype(np.float32) * [1, 0.75]
+    unseen = np.zeros(len(r_kp), bool)  # none of the reference's keypoints is matched
+    mask = np.zeros((240, 320), bool)
+    mask[100:130, 150:180] = True
+    quiet = np.where(mask, 0.9, 0.05).astype(np.float32)  # only the object changed
+    noisy = np.where(mask, 0.9, 0.6).astype(np.float32)  # everything around it changed too
+    valid = np.ones((240, 320), bool)
+
+    def one(change, conf=DEFAULT_CONF):
+        p = Proposal(mask, (150, 100, 180, 130), 0.9)
+        verify([p], dict(conf), scale, q, r, q_kp, np.zeros(30, bool), r_kp, unseen, None, (1, 1), None,
+               (change, valid))
+        return p
+
+    assert one(quiet).why == "" and one(quiet).ring_changed == 0.0
+    assert "surroundings not seen" in one(noisy).why
+    assert "surroundings not seen" in one(quiet, dict(DEFAULT_CONF, max_ring_change=0)).why  # keypoints only
+    valid[:] = False  # outside the overlap: nothing says the surroundings were seen
+    assert "surroundings not seen" in one(quiet).why
+
+
 def test_a_strip_that_parallax_could_reveal_is_not_reported_and_an_object_beside_it_is():
     """When the camera moves, background behind a nearer surface is revealed over a strip as wide as the
     difference in parallax between the two depths: new to the query by every other cue. A box no wider than
