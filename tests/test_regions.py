@@ -256,6 +256,8 @@ def test_two_way_ncc_finds_moved_content_and_not_foreign_content():
 
 @pytest.mark.parametrize("conf,key", [({"registration": {"smooth": 4}}, "smooth"),
                                       ({"regions": {"max_ncc": -1}}, "max_ncc"),
+                                      ({"regions": {"max_parallax": -1}}, "max_parallax"),
+                                      ({"regions": {"max_ring_change": "x"}}, "max_ring_change"),
                                       ({"regions": {"nope": 1}}, "nope"),
                                       ({"method": "magic"}, "method")])
 def test_bad_settings_are_refused_by_name(conf, key):
