@@ -112,15 +112,17 @@ def run(args: argparse.Namespace) -> int:
         with_method,
     )
     from detector.features import FeatureError
-    from detector.pipeline import PRESETS, Pipeline, read_image
+    from detector.pipeline import Pipeline, read_image, resolve_conf
     from fleet.conf import ConfigError
 
     def fail(msg: str) -> int:
         print(f"fleetwatch calibrate: {msg}", file=sys.stderr)
         return 2
 
-    if args.preset not in PRESETS:
-        return fail(f"unknown preset {args.preset!r} (one of {', '.join(PRESETS)})")
+    try:  # before anything slow: a typo in the preset is said first
+        resolve_conf(args.preset)
+    except ConfigError as e:
+        return fail(str(e))
     try:
         pairs, rule = list_pairs(args.frames, args.max_pairs)
     except ValueError as e:

@@ -119,8 +119,10 @@ class Proposal:
     ncc: float = 1.0
     descriptor: float | None = None
     context: float = 1.0  # share of the reference's keypoints around the box that are static matches
-    parallax: float = 0.0  # spread of parallax around the box ÷ the box's extent along it
-    ring_changed: float = 1.0  # share of the ring's valid pixels whose change is above ``low``
+    parallax: float = 0.0  # spread of parallax around the box ÷ its extent along it (measured when no earlier
+    # test failed, or with ``measure_all``)
+    ring_changed: float = 1.0  # share of the ring's valid pixels whose change is above ``low`` (measured
+    # where the keypoints alone leave the surroundings unseen, or with ``measure_all``)
     why: str = ""  # the first test it failed ("" = kept)
 
 
@@ -266,13 +268,14 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
                 or p.n_unmatched < c["ratio"] * p.n_matched):
             fails.append(f"keypoints: {p.n_unmatched} unmatched, {p.n_matched} matched")
         p.context = context_share(r_kp, r_matched, full)
-        if change is not None:
+        measure = c["measure_all"] or p.context < c["min_context"]  # the ring decides only then
+        if change is not None and measure:
             p.ring_changed = ring_changed(change[0], change[1], p.box, float(c["low"]), scale)
         seen_densely = 0 < c["max_ring_change"] and p.ring_changed <= c["max_ring_change"]
         if p.context < c["min_context"] and not seen_densely:
             fails.append(f"surroundings not seen by the reference ({p.context:.2f} matched, "
                          f"{p.ring_changed:.0%} changed)")
-        if parallax is not None:
+        if parallax is not None and (c["measure_all"] or not fails):
             p.parallax = parallax_ratio(parallax[0], parallax[1], full)
             if c["max_parallax"] > 0 and p.parallax >= c["max_parallax"]:
                 fails.append(f"may be background revealed by parallax (spread {p.parallax:.2f}× the box)")
