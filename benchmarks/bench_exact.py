@@ -1,15 +1,19 @@
-"""Output-preserving rewrites of three hot spots, each against what it replaced (a benchmark, not a test).
+"""Output-preserving rewrites of four hot spots, each against what it replaced (a benchmark, not a test).
 
     python benchmarks/bench_exact.py ../shared/data/obchange_livingarea [--frames 12] [--rounds 5]
 
 On the first ``--frames`` comparisons of the dataset (reference by pose, the default pipeline, one thread)
-it records the inputs of the three rewritten steps and times both versions on them (CPU time, median):
+it records the inputs of the rewritten steps and times both versions on them (CPU time, median):
 
 - the registration's normalisation of its sampled dense descriptors: ``torch.nn.functional.normalize``
   along the channel axis against NumPy's sum of squares (``detector.registration.sample_dense``);
 - the proposals' h-maxima: ``skimage.morphology.h_maxima`` against iterated OpenCV dilation
   (``detector.regions.h_maxima``);
-- the dense-map cache key of a frame: BLAKE2b against CRC-32 + Adler-32 (``detector.pipeline._digest``).
+- the dense-map cache key of a frame: BLAKE2b against CRC-32 + Adler-32 (``detector.pipeline._digest``);
+- the registration (``detector.registration.register``): every hypothesis sampled and the whole
+  descriptor-evidence map computed (``register_whole`` below, the code until 2026-12-17), against the
+  hypotheses that repeat H⁻¹ skipped and the evidence of only the cells the verification read in that
+  comparison (``CellEvidence``); identical = the same offsets and the same evidence in every cell read.
 
 Each line says whether the two versions gave identical results on every recorded input (bit for bit).
 """
@@ -40,6 +44,53 @@ def cpu_ms(fn: Callable[[], Any], rounds: int) -> float:
     return statistics.median(times)
 
 
+def register_whole(rf: Any, qf: Any, static: Any, hmat: np.ndarray, q_dense: Any, r_dense: Any, k: int,
+                   radius: float, smooth: int) -> tuple[np.ndarray, np.ndarray]:
+    """The registration before the rewrite: the offsets and the whole evidence map (0 outside the reference)."""
+    import cv2
+    from scipy.spatial import cKDTree
+
+    from detector.registration import CELL, CellEvidence, cell_centres, sample_dense
+
+    qw, qh = qf.image_size
+    cc = cell_centres(q_dense.size)
+    gh, gw = cc.shape[:2]
+    h_inv = np.linalg.inv(hmat)
+    flat = cc.reshape(-1, 2) / np.array([q_dense.size[0] / qw, q_dense.size[1] / qh])
+    base = cv2.perspectiveTransform(flat.reshape(-1, 1, 2), h_inv).reshape(-1, 2)
+    rw, rh = rf.image_size
+    valid = ((base[:, 0] >= 0) & (base[:, 0] < rw) & (base[:, 1] >= 0) & (base[:, 1] < rh)).reshape(gh, gw)
+    hyps = [base]
+    if len(static) and k > 0:
+        qk = qf.keypoints[static.query].astype(np.float64)
+        rk = rf.keypoints[static.ref].astype(np.float64)
+        res = rk - cv2.perspectiveTransform(qk.reshape(-1, 1, 2), h_inv).reshape(-1, 2)
+        kk = min(k, len(qk))
+        dist, idx = cKDTree(qk).query(flat, k=kk)
+        dist, idx = dist.reshape(len(flat), kk), idx.reshape(len(flat), kk)
+        for j in range(kk):
+            o = res[idx[:, j]].copy()
+            o[dist[:, j] > radius] = 0.0
+            hyps.append(base + o)
+    cand = np.stack(hyps, 1)
+    rs = np.array([r_dense.size[0] / rw, r_dense.size[1] / rh])
+    q_feats = q_dense.feats.reshape(q_dense.feats.shape[0], -1)
+    desc, inside = sample_dense(r_dense, cand * rs)
+    sim = np.einsum("cn,cnk->nk", q_feats, desc)
+    sim[~inside] = -1.0
+    chosen = cand[np.arange(len(flat)), sim.argmax(1)] - base
+    offsets = chosen.reshape(gh, gw, 2).astype(np.float32)
+    if smooth > 1:
+        offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(offsets[..., i]), int(smooth)) for i in range(2)], -1)
+    at = base + offsets.reshape(-1, 2)
+    desc, inside = sample_dense(r_dense, (at[:, None, :] + CellEvidence.JITTER[None]) * rs)
+    sim = np.einsum("cn,cnk->nk", q_feats, desc)
+    sim[~inside] = -1.0
+    evidence = (1.0 - sim.max(1)).reshape(gh, gw).astype(np.float32)
+    assert CELL == 8
+    return offsets, np.where(valid, evidence, np.float32(0.0))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
@@ -52,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     from skimage.morphology import h_maxima as sk_h_maxima
 
     import detector.regions as regions
+    import detector.registration as registration
     from detector.evaluate import build_jobs, default_conf
     from detector.pipeline import Pipeline, _digest
     from fleet.dataset import load_dataset
@@ -63,6 +115,16 @@ def main(argv: list[str] | None = None) -> int:
     frames: list[np.ndarray] = []
     grid_sample = F.grid_sample
     ours_h_maxima = regions.h_maxima
+    ours_register, ours_getitem = registration.register, registration.CellEvidence.__getitem__
+    registrations: list[tuple[tuple[Any, ...], list[Any]]] = []  # register's arguments, the cells read
+
+    def spy_register(*a: Any) -> Any:
+        registrations.append((a, []))
+        return ours_register(*a)
+
+    def spy_getitem(self: Any, key: Any) -> Any:
+        registrations[-1][1].append(key)
+        return ours_getitem(self, key)
 
     def spy_grid_sample(*a: Any, **k: Any) -> Any:
         out = grid_sample(*a, **k)
@@ -77,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     jobs, _, _ = build_jobs(load_dataset(args.dataset), dict(default_conf))
     jobs = [j for j in jobs if j.load_ref is not None][: args.frames]
     F.grid_sample, regions.h_maxima = spy_grid_sample, spy_h_maxima
+    registration.register, registration.CellEvidence.__getitem__ = spy_register, spy_getitem
     try:
         for job in jobs:
             query = job.load_query()
@@ -84,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
             pipe.compare(job.load_ref(), query)
     finally:
         F.grid_sample, regions.h_maxima = grid_sample, ours_h_maxima
+        registration.register, registration.CellEvidence.__getitem__ = ours_register, ours_getitem
     samples = [s for s in samples if s.shape[1] > 10_000]  # the registration's, not XFeat's keypoint sampling
 
     def torch_norm(x: np.ndarray) -> np.ndarray:
@@ -95,6 +159,19 @@ def main(argv: list[str] | None = None) -> int:
         y /= np.maximum(np.sqrt(np.einsum("cn,cn->n", y, y)), np.float32(1e-12))
         return y
 
+    def register_now(a: tuple[tuple[Any, ...], list[Any]]) -> tuple[np.ndarray, list[np.ndarray]]:
+        reg = ours_register(*a[0])
+        return reg.cell_offsets, [reg.cell_evidence[key] for key in a[1]]
+
+    def register_before(a: tuple[tuple[Any, ...], list[Any]]) -> tuple[np.ndarray, list[np.ndarray]]:
+        offsets, evidence = register_whole(*a[0])
+        return offsets, [evidence[key] for key in a[1]]
+
+    def same(x: Any, y: Any) -> bool:
+        if isinstance(x, tuple | list):
+            return len(x) == len(y) and all(same(u, v) for u, v in zip(x, y, strict=True))
+        return np.array_equal(x, y)
+
     rows = [
         ("normalise the sampled dense descriptors (per call)", samples,
          lambda x: torch_norm(x), lambda x: numpy_norm(x)),
@@ -102,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
          lambda a: sk_h_maxima(a[0], a[1]), lambda a: ours_h_maxima(a[0], a[1])),
         ("dense-cache key of a 640×480 frame (per image)", frames,
          lambda x: hashlib.blake2b(np.ascontiguousarray(x).data, digest_size=16).digest(), lambda x: _digest(x)),
+        ("the registration, offsets and the evidence read (per comparison)",
+         [r for r in registrations if r[0][4] is not None and r[0][5] is not None], register_before, register_now),
     ]
     print(f"`python benchmarks/bench_exact.py {args.dataset} --frames {len(jobs)} --rounds {args.rounds}`: "
           f"{len(jobs)} comparisons, one thread, CPU ms (median over inputs of each input's median)\n")
@@ -113,8 +192,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         t_before = statistics.median(cpu_ms(lambda x=x, f=before: f(x), args.rounds) for x in inputs)
         t_now = statistics.median(cpu_ms(lambda x=x, f=now: f(x), args.rounds) for x in inputs)
-        same = "–" if "key" in name else ("yes" if all(np.array_equal(before(x), now(x)) for x in inputs) else "NO")
-        print(f"| {name} | {len(inputs)} | {t_before:.1f} ms | {t_now:.1f} ms | {same} |")
+        ok = "–" if "key" in name else ("yes" if all(same(before(x), now(x)) for x in inputs) else "NO")
+        print(f"| {name} | {len(inputs)} | {t_before:.1f} ms | {t_now:.1f} ms | {ok} |")
     return 0
 
 

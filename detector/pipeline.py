@@ -582,11 +582,10 @@ class Pipeline:
         fields["n_inliers"] = len(reg.static)
         rc = c["regions"]
         props = propose(change, valid, rc, scale)
-        ev = None if reg.cell_evidence is None else np.where(reg.cell_valid, reg.cell_evidence, 0.0)
         grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
         sq = q_kp[reg.static.query]  # the static matches' parallax: query position − H(reference position)
-        props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, ev, cell_scale,
+        props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, reg.cell_evidence, cell_scale,
                        (sq, sq - r_kp[reg.static.ref]), (change, valid))
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))

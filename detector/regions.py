@@ -70,12 +70,15 @@ the background between them joins into frame-sized components, and cutting them 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from fleet.geometry import box_area, box_intersection
+
+if TYPE_CHECKING:
+    from detector.registration import CellEvidence
 
 DEFAULT_CONF: dict[str, Any] = {
     "low": 0.4,  # change above this can belong to a region (watershed mask)
@@ -245,7 +248,7 @@ def parallax_ratio(pts: np.ndarray, offsets: np.ndarray, box: tuple[float, float
 
 def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.ndarray, r_grey: np.ndarray,
            q_kp: np.ndarray, q_matched: np.ndarray, r_kp: np.ndarray, r_matched: np.ndarray,
-           cell_evidence: np.ndarray | None, cell_scale: tuple[float, float],
+           cell_evidence: np.ndarray | CellEvidence | None, cell_scale: tuple[float, float],
            parallax: tuple[np.ndarray, np.ndarray] | None = None,
            change: tuple[np.ndarray, np.ndarray] | None = None) -> list[Proposal]:
     """Measure every cue on each proposal and set ``why`` to the tests it fails (see the docstring).

@@ -49,6 +49,49 @@ class DenseMap:
     size: tuple[int, int]
 
 
+class CellEvidence:
+    """The learned change cue per query cell: 1 − the best cosine between the query cell's dense descriptor
+    and the reference's at the cell's registered position (±half a cell), 0 where the cell's H⁻¹ falls
+    outside the reference. Indexed like an [h x w] array (``ev[r0:r1, c0:c1]``, ``np.asarray(ev)``).
+
+    Computed per cell on first use and kept: only the cells of the proposals that reach the descriptor cue
+    are ever read, a few hundred of 4800, and the whole map cost two fifths of the registration (one bilinear
+    sample of the reference's map per cell and offset). A cell's value does not depend on which others
+    were asked for (``tests/test_registration.py``)."""
+
+    JITTER = np.array([(dx, dy) for dy in (-CELL / 2, 0, CELL / 2) for dx in (-CELL / 2, 0, CELL / 2)])
+
+    def __init__(self, q_feats: np.ndarray, r_dense: DenseMap, at: np.ndarray, rs: np.ndarray,
+                 valid: np.ndarray) -> None:
+        self._q = q_feats  # [C x N] the query cells' descriptors
+        self._r, self._at, self._rs = r_dense, at, rs  # reference map, registered positions [N x 2] (ref px)
+        self._valid = valid
+        self._values = np.zeros(valid.shape, np.float32)
+        self._done = ~valid  # invalid cells read 0 without being computed
+        self.shape = valid.shape
+
+    def _fill(self, rows: slice, cols: slice) -> None:
+        todo = np.zeros(self.shape, bool)
+        todo[rows, cols] = ~self._done[rows, cols]
+        n = np.flatnonzero(todo)
+        if not len(n):
+            return
+        desc, inside = sample_dense(self._r, (self._at[n, None, :] + self.JITTER[None]) * self._rs)
+        sim = np.einsum("cn,cnk->nk", self._q[:, n], desc)
+        sim[~inside] = -1.0
+        self._values.flat[n] = (1.0 - sim.max(1)).astype(np.float32)
+        self._done.flat[n] = True
+
+    def __getitem__(self, key: tuple[slice, slice]) -> np.ndarray:
+        rows, cols = key
+        self._fill(rows, cols)
+        return self._values[rows, cols]
+
+    def __array__(self, dtype: object = None, copy: object = None) -> np.ndarray:
+        self._fill(slice(None), slice(None))
+        return self._values if dtype is None else self._values.astype(dtype)
+
+
 @dataclass
 class Registration:
     """Query ↔ reference geometry, query pixels unless said otherwise."""
@@ -56,7 +99,7 @@ class Registration:
     homography: np.ndarray  # 3×3 reference → query
     static: Matches  # mutual candidates consistent with F or H: the scene that is still there
     cell_offsets: np.ndarray  # [h x w x 2] correction (reference px) added to H⁻¹(cell centre)
-    cell_evidence: np.ndarray | None  # [h x w] 1 − descriptor cosine at the registered position (None: no map)
+    cell_evidence: CellEvidence | None  # [h x w] descriptor change at the registered position (None: no map)
     cell_valid: np.ndarray  # [h x w] bool: the cell's H⁻¹ lies inside the reference
 
     def mapping(self, scale: float, query_size: tuple[int, int]) -> np.ndarray:
@@ -144,7 +187,7 @@ def register(rf: Features, qf: Features, static: Matches, hmat: np.ndarray, q_de
     offsets = np.zeros((gh, gw, 2), np.float32)
     if q_dense is None or r_dense is None:
         return Registration(hmat, static, offsets, None, valid)
-    hyps = [base]
+    hyps, near = [base], [np.ones(len(flat), bool)]
     if len(static) and k > 0:
         from scipy.spatial import cKDTree
 
@@ -156,13 +199,18 @@ def register(rf: Features, qf: Features, static: Matches, hmat: np.ndarray, q_de
         dist, idx = dist.reshape(len(flat), kk), idx.reshape(len(flat), kk)
         for j in range(kk):
             o = res[idx[:, j]].copy()
-            o[dist[:, j] > radius] = 0.0
+            near.append(dist[:, j] <= radius)
+            o[~near[-1]] = 0.0
             hyps.append(base + o)
     cand = np.stack(hyps, 1)  # [N, K+1, 2] reference px
     rs = np.array([r_dense.size[0] / rw, r_dense.size[1] / rh])
-    desc, inside = sample_dense(r_dense, cand * rs)  # [C, N, K+1]
-    sim = np.einsum("cn,cnk->nk", q_dense.feats.reshape(q_dense.feats.shape[0], -1), desc)
-    sim[~inside] = -1.0
+    q_feats = q_dense.feats.reshape(q_dense.feats.shape[0], -1)
+    # A match beyond ``radius`` gives the cell H⁻¹ itself, already hypothesis 0: only the others are sampled,
+    # and the repeats score -1 — argmax keeps the first of equal scores, so the choice is the same.
+    cell, hyp = np.nonzero(np.stack(near, 1))
+    desc, inside = sample_dense(r_dense, cand[cell, hyp] * rs)  # [C, M]
+    sim = np.full(cand.shape[:2], -1.0, np.float32)  # [N, K+1]
+    sim[cell, hyp] = np.where(inside, np.einsum("cm,cm->m", q_feats[:, cell], desc), np.float32(-1.0))
     best = sim.argmax(1)
     chosen = cand[np.arange(len(flat)), best] - base
     # The offset field is piecewise smooth: a cell takes the median of its neighbourhood's choices, so an
@@ -172,11 +220,6 @@ def register(rf: Features, qf: Features, static: Matches, hmat: np.ndarray, q_de
     if smooth > 1:  # OpenCV's float median takes 3 or 5
         offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(offsets[..., i]), int(smooth)) for i in range(2)], -1)
     # descriptor evidence at the registered position (±half a cell), not the best of all hypotheses
-    at = base + offsets.reshape(-1, 2)
-    jitter = np.array([(dx, dy) for dy in (-CELL / 2, 0, CELL / 2) for dx in (-CELL / 2, 0, CELL / 2)])
-    desc, inside = sample_dense(r_dense, (at[:, None, :] + jitter[None]) * rs)
-    sim = np.einsum("cn,cnk->nk", q_dense.feats.reshape(q_dense.feats.shape[0], -1), desc)
-    sim[~inside] = -1.0
-    evidence = (1.0 - sim.max(1)).reshape(gh, gw).astype(np.float32)
+    evidence = CellEvidence(q_feats, r_dense, base + offsets.reshape(-1, 2), rs, valid)
     return Registration(hmat, static, offsets, evidence, valid)
 

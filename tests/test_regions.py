@@ -20,7 +20,7 @@ from detector.regions import (
     suppress,
     verify,
 )
-from detector.registration import register, static_matches
+from detector.registration import DenseMap, register, static_matches
 from fleet.conf import ConfigError
 
 
@@ -70,6 +70,34 @@ def test_register_without_a_dense_map_keeps_the_homography():
     # the mapping is H⁻¹ at working scale: the query pixel (100, 100) comes from the wall 50 px to its left
     x, y = m[50, 50]
     assert abs((x + 0.5) * 2 - 0.5 - (100.5 + 50 - 0.5)) < 1.5 and abs((y + 0.5) * 2 - 0.5 - 100.5 + 0.5) < 1.5
+
+
+def test_descriptor_evidence_is_high_only_where_the_reference_differs_and_computed_only_where_read():
+    """The learned cue per cell: 0 where the reference's descriptor at the registered position is the
+    query's, high on a block of foreign cells, 0 outside the reference; each cell computed when first read,
+    and its value the same whichever cells were read before (the verdicts must not depend on it)."""
+    rng = np.random.default_rng(3)
+    q = rng.standard_normal((16, 60, 80)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=0, keepdims=True)
+    r = q.copy()
+    r[:, 20:26, 30:38] = np.roll(q[:, 20:26, 30:38], 3, axis=0)  # a new object: other descriptors there
+    pts = np.array([[100.0, 100.0], [500, 100], [100, 400], [500, 400]])
+    hmat = np.array([[1, 0, -64.0], [0, 1, 0], [0, 0, 1]])  # the query sees 64 px (8 cells) left of the reference
+    # the reference's map, moved so that cell (j, i) of the query registers onto cell (j, i + 8) of it
+    r = np.concatenate([r[:, :, :8] * 0, r[:, :, :-8]], axis=2)
+    rf, qf = _feats(pts + [64, 0]), _feats(pts)
+    none = Matches(np.zeros(0, int), np.zeros(0, int), np.zeros(0, np.float32))
+    args = (rf, qf, none, hmat, DenseMap(q, (640, 480)), DenseMap(r, (640, 480)))
+    lazy, full = register(*args), np.asarray(register(*args).cell_evidence)
+    block = lazy.cell_evidence[18:28, 70:80]
+    assert np.array_equal(block, full[18:28, 70:80])
+    assert np.array_equal(np.asarray(lazy.cell_evidence), full)
+    foreign = np.zeros(full.shape, bool)
+    foreign[20:26, 30:38] = True  # the foreign block (query cells)
+    assert full[foreign].min() > 0.3
+    assert np.abs(full[~foreign & register(*args).cell_valid]).max() < 1e-5
+    outside = ~lazy.cell_valid
+    assert outside.any() and not full[outside].any()
 
 
 def _blob(shape, cx, cy, r, v):
