@@ -22,7 +22,12 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/fleetwatch up
 
-test: $(STAMP)
+# the tests also run XFeat in ONNX Runtime (the optional [onnx] extra; not needed by the demo)
+$(VENV)/.onnx: $(STAMP)
+	$(BIN)/pip install -q -e ".[onnx]"
+	touch $@
+
+test: $(STAMP) $(VENV)/.onnx
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

@@ -45,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", choices=("store", "preset"), default="store",
                     help="the comparison method: the one the store calibrated for the camera on the clean run (as "
                          "the service's default [detector] method = \"store\"), or always the preset's")
+    ap.add_argument("--onnx", action="store_true",
+                    help="also the fast path with XFeat's network in ONNX Runtime (backend runtime = \"onnxruntime\", "
+                         "the [onnx] extra); its reports are compared with the torch fast path's")
     args = ap.parse_args(argv)
 
     import cv2
@@ -65,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     from store.serve import ReferenceStore, load_run
 
     conf = bf.fleet_conf("tcp/127.0.0.1:1", 1, args.backend)
+    if args.onnx:  # the store's and the slow / fast paths' backend in torch, whatever is installed
+        conf = msgspec.structs.replace(conf, detector=msgspec.structs.replace(
+            conf.detector, backend_conf={**conf.detector.backend_conf, "runtime": "torch"}))
     clean, query = bf.sim_runs(conf, None)
     frames, poses = bf.load_query(query)
     store = ReferenceStore(load_run(clean, conf), conf)
@@ -74,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     cam = conf.robots[0].cameras[0]
     sift = get_backend("sift", {"threads": 1})
     slow, fast = Pipeline(conf.detector.preset, backend=be), Pipeline(conf.detector.preset, backend=be)
+    paths = {"slow": slow, "fast": fast}
+    if args.onnx:
+        paths["onnx"] = Pipeline(conf.detector.preset, backend=get_backend(
+            args.backend, {**st.pipeline.backend.conf, "threads": 1, "runtime": "onnxruntime"}))
     jobs = []
     for f in frames[:: max(1, len(frames) // args.frames)][: args.frames]:
         base = interpolate(poses, f.stamp, max_gap=1.0)
@@ -93,20 +103,20 @@ def main(argv: list[str] | None = None) -> int:
             float(SERVICE_CONF["confirm_iou"]), use_method=args.method == "store", use_dense=fast_path)
         return (time.thread_time() - c0) * 1e3, msgspec.structs.replace(rep, timings_ms={})
 
-    cpu = {"slow": [np.inf] * len(jobs), "fast": [np.inf] * len(jobs), "sift": [np.inf] * len(jobs)}
-    same = 0
+    cpu = {k: [np.inf] * len(jobs) for k in (*paths, "sift")}
+    same = same_onnx = 0
     for _ in range(max(1, args.rounds)):
         for i, (img, reply) in enumerate(jobs):
-            slow._dense_cache.clear()  # the slow path had no maps of this frame's images yet
-            t_slow, r_slow = run(slow, img, reply, False)
-            fast._dense_cache.clear()
-            t_fast, r_fast = run(fast, img, reply, True)
+            reps = {}
+            for k, pipe in paths.items():
+                pipe._dense_cache.clear()  # no maps of this frame's images yet (the slow path's premise)
+                t, reps[k] = run(pipe, img, reply, k != "slow")
+                cpu[k][i] = min(cpu[k][i], t)
             c0 = time.thread_time()
             sift.extract(img)
-            t_sift = (time.thread_time() - c0) * 1e3
-            for k, v in (("slow", t_slow), ("fast", t_fast), ("sift", t_sift)):
-                cpu[k][i] = min(cpu[k][i], v)
-            same += r_slow == r_fast
+            cpu["sift"][i] = min(cpu["sift"][i], (time.thread_time() - c0) * 1e3)
+            same += reps["slow"] == reps["fast"]
+            same_onnx += "onnx" in reps and reps["onnx"] == reps["fast"]
     n = len(jobs) * max(1, args.rounds)
     chosen = {r.method for _, r in jobs}
     preset_s = f"the preset's ({conf.detector.preset})"
@@ -116,10 +126,15 @@ def main(argv: list[str] | None = None) -> int:
     mean = {k: float(np.mean(v)) for k, v in cpu.items()}
     print(f"`python benchmarks/bench_frame_cost.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "
           f"{len(jobs)} frames × {args.rounds} rounds, backend {be.name} {be.settings()}, one thread, "
-          f"load average {os.getloadavg()[0]:.2f}; method {method}; reports identical in {same} of {n} frame runs\n")
+          f"load average {os.getloadavg()[0]:.2f}; method {method}; reports identical in {same} of {n} frame runs"
+          + (f"; the ONNX Runtime path's reports equal to the torch fast path's in {same_onnx} of {n}" if args.onnx
+             else "") + "\n")
     print("| path | CPU ms / frame, median | mean | ÷ one SIFT extraction (median) |\n|---|---|---|---|")
-    labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"), ("sift", "one OpenCV SIFT extraction"))
+    labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"),
+              ("onnx", "fast path, XFeat in ONNX Runtime"), ("sift", "one OpenCV SIFT extraction"))
     for k, label in labels:
+        if k not in cpu:
+            continue
         print(f"| {label} | {med[k]:.0f} | {mean[k]:.0f} | {med[k] / med['sift']:.2f} |")
     ok = med["fast"] <= TARGET_MS
     print(f"\n{'✓' if ok else '✗'} CPU per frame ≤ {TARGET_MS:.0f} ms (fast path, median): {med['fast']:.0f} ms "

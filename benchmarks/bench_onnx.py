@@ -1,14 +1,14 @@
 """XFeat's backbone in ONNX Runtime against torch eager, fp32 and bf16 (a benchmark, not a test).
 
-    pip install onnxruntime onnx      # measurement only: not a dependency of fleetwatch
+    pip install -e ".[onnx]"      # the optional extra (onnxruntime, onnx); `make test` installs it
     python benchmarks/bench_onnx.py [--rounds 3]
 
 The backbone (``kornia.feature.XFeat.net``, the registry weights) is exported once with torch's TorchScript
 ONNX exporter (opset 17, fixed 640×480 input) and run by ONNX Runtime's CPU execution provider with one
 intra-op thread, beside torch eager in fp32 and under bfloat16 autocast, one thread, on four generated
 640×480 frames; CPU time of the call (median per round). The largest difference of the dense descriptor
-output against torch fp32 is printed: an ONNX Runtime path would change outputs against the default
-(bf16 on CPUs that have it), so it could become a default only after the quality benchmarks.
+output against torch fp32 is printed. The backend's ``runtime = "onnxruntime"`` (``detector.ort``) runs the
+same export inside ``extract``; its cost in the service's own call is ``bench_frame_cost.py --onnx``.
 """
 
 from __future__ import annotations
