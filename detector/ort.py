@@ -33,7 +33,7 @@ from fleet.conf import ConfigError
 log = logging.getLogger(__name__)
 
 OPSET = 17
-INSTALL = 'pip install "fleetwatch[onnx]"  (onnxruntime and onnx)'
+INSTALL = 'pip install -e ".[onnx]" in the fleetwatch checkout (onnxruntime and onnx)'
 
 
 def available() -> bool:

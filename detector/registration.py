@@ -57,7 +57,7 @@ class CellEvidence:
     Computed per cell on first use and kept: only the cells of the proposals that reach the descriptor cue
     are ever read, a few hundred of 4800, and the whole map cost two fifths of the registration (one bilinear
     sample of the reference's map per cell and offset). A cell's value does not depend on which others
-    were asked for (``tests/test_registration.py``)."""
+    were asked for (``tests/test_regions.py``)."""
 
     JITTER = np.array([(dx, dy) for dy in (-CELL / 2, 0, CELL / 2) for dx in (-CELL / 2, 0, CELL / 2)])
 
@@ -65,7 +65,6 @@ class CellEvidence:
                  valid: np.ndarray) -> None:
         self._q = q_feats  # [C x N] the query cells' descriptors
         self._r, self._at, self._rs = r_dense, at, rs  # reference map, registered positions [N x 2] (ref px)
-        self._valid = valid
         self._values = np.zeros(valid.shape, np.float32)
         self._done = ~valid  # invalid cells read 0 without being computed
         self.shape = valid.shape
@@ -89,7 +88,7 @@ class CellEvidence:
 
     def __array__(self, dtype: object = None, copy: object = None) -> np.ndarray:
         self._fill(slice(None), slice(None))
-        return self._values if dtype is None else self._values.astype(dtype)
+        return np.array(self._values, dtype=dtype)  # a copy: the cache stays as computed
 
 
 @dataclass

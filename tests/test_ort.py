@@ -47,7 +47,7 @@ def test_the_runtime_setting_is_checked_and_auto_takes_what_can_run_here(monkeyp
             ort.resolve_runtime("onnxruntime", device, bf16)
     monkeypatch.setattr(ort, "available", lambda: False)
     assert ort.resolve_runtime("auto", "cpu", False) == "torch"
-    with pytest.raises(ConfigError, match=r"fleetwatch\[onnx\]"):
+    with pytest.raises(ConfigError, match=r"pip install -e \"\.\[onnx\]\""):
         ort.resolve_runtime("onnxruntime", "cpu", False)
     monkeypatch.setattr(ort, "available", lambda: True)
     assert ort.resolve_runtime("auto", "cpu", False) == "onnxruntime"
