@@ -29,6 +29,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -103,6 +104,17 @@ def main(argv: list[str] | None = None) -> int:
             float(SERVICE_CONF["confirm_iou"]), use_method=args.method == "store", use_dense=fast_path)
         return (time.thread_time() - c0) * 1e3, msgspec.structs.replace(rep, timings_ms={})
 
+    from detector import compare as compare_mod
+
+    asked = {True: 0, False: 0}  # the confirmation's second comparisons: regions needed / stopped after matching
+    needs = compare_mod.NeedsRegions.__call__
+
+    def counting(self: Any, overlap: Any, matched: Any) -> bool:
+        out = needs(self, overlap, matched)
+        asked[out] += 1
+        return out
+
+    compare_mod.NeedsRegions.__call__ = counting
     cpu = {k: [np.inf] * len(jobs) for k in (*paths, "sift")}
     same = same_onnx = 0
     for _ in range(max(1, args.rounds)):
@@ -128,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(jobs)} frames × {args.rounds} rounds, backend {be.name} {be.settings()}, one thread, "
           f"load average {os.getloadavg()[0]:.2f}; method {method}; reports identical in {same} of {n} frame runs"
           + (f"; the ONNX Runtime path's reports equal to the torch fast path's in {same_onnx} of {n}" if args.onnx
-             else "") + "\n")
+             else "") + f"; second comparisons (confirmation) stopped after matching in {asked[False]} of "
+          f"{asked[False] + asked[True]}\n")
     print("| path | CPU ms / frame, median | mean | ÷ one SIFT extraction (median) |\n|---|---|---|---|")
     labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"),
               ("onnx", "fast path, XFeat in ONNX Runtime"), ("sift", "one OpenCV SIFT extraction"))

@@ -18,7 +18,9 @@ comparison merely failed to propose or verify (a farther, more oblique view) sta
 dropping every region the second comparison did not also report cost more recall than it bought
 precision (BENCHMARKS.md). When the second comparison cannot be made at all, the first one's regions stand
 (one reference is all there is). The extra comparison runs only for frames with regions, so change-free
-frames cost one comparison.
+frames cost one comparison; and it stops after matching when no region is one it could refute (in its
+view and its content held: ``NeedsRegions``), the usual case for a real change, because its own regions
+could then change nothing.
 """
 
 from __future__ import annotations
@@ -67,7 +69,9 @@ class PipelineLike(Protocol):
                        query_feats: Features | None, delta: float, eps: float | None = None
                        ) -> tuple[Report, Any]:
         """``compare`` and its trace (``query_matched``: the query keypoints statically matched; may be None);
-        ``ref_dense=`` and ``method=`` as for ``compare``."""
+        ``ref_dense=`` and ``method=`` as for ``compare``. The confirmation also passes ``regions_needed=``
+        (``NeedsRegions``): a pipeline may stop before its regions when it says False, or ignore it (a full
+        comparison gives the same verdict)."""
         ...
 
 
@@ -92,6 +96,36 @@ def content_present(regions: Sequence[Region], query_kp: np.ndarray, query_match
     return out
 
 
+def seen_by(regions: Sequence[Region], overlap: Sequence[tuple[int, int]] | None) -> np.ndarray:
+    """Per region: does its box centre lie in ``overlap`` (another reference's overlap polygon, query px)?
+    No polygon (fewer than 3 points): unknown, every region counts as seen."""
+    seen = np.ones(len(regions), bool)
+    if overlap is not None and len(overlap) >= 3:
+        import cv2
+
+        poly = np.asarray(overlap, np.float32).reshape(-1, 1, 2)
+        for i, r in enumerate(regions):
+            cx, cy = (r.bbox[0] + r.bbox[2]) / 2, (r.bbox[1] + r.bbox[3]) / 2
+            seen[i] = cv2.pointPolygonTest(poly, (float(cx), float(cy)), False) >= 0
+    return seen
+
+
+class NeedsRegions:
+    """For a second comparison: given its overlap polygon and the query's matched flags, can its regions
+    still change ``confirmed``'s verdict on ``regions``? Only for a region it sees and whose content it holds:
+    every other region stands whatever it proposes. When none is left, the comparison may stop before its
+    regions (registration, change evidence, proposals: most of its cost) with the same outcome. A plain
+    object, not a closure, so that it travels to a worker process (``detector.pool``)."""
+
+    def __init__(self, regions: Sequence[Region], query_kp: np.ndarray | None) -> None:
+        self.regions, self.query_kp = list(regions), query_kp
+
+    def __call__(self, overlap: Sequence[tuple[int, int]] | None, matched: np.ndarray | None) -> bool:
+        held = (np.ones(len(self.regions), bool) if matched is None or self.query_kp is None
+                else content_present(self.regions, self.query_kp, matched))
+        return bool((seen_by(self.regions, overlap) & held).any())
+
+
 def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
               other_overlap: Sequence[tuple[int, int]] = (), present: np.ndarray | None = None) -> list[Region]:
     """The regions that a region of the other comparison shows too (box IoU ≥ ``iou``, or an overlap that
@@ -101,14 +135,7 @@ def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
     (``present[i]`` False, see ``content_present``; None = unknown, held), stands."""
     if not regions:
         return []
-    seen = np.ones(len(regions), bool)
-    if len(other_overlap) >= 3:
-        import cv2
-
-        poly = np.asarray(other_overlap, np.float32).reshape(-1, 1, 2)
-        for i, r in enumerate(regions):
-            cx, cy = (r.bbox[0] + r.bbox[2]) / 2, (r.bbox[1] + r.bbox[3]) / 2
-            seen[i] = cv2.pointPolygonTest(poly, (float(cx), float(cy)), False) >= 0
+    seen = seen_by(regions, other_overlap)
     held = np.ones(len(regions), bool) if present is None else np.asarray(present, bool)
     hit = np.zeros(len(regions), bool)
     if others:
@@ -123,15 +150,17 @@ def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
 Second = tuple[Report, "np.ndarray | None"]  # a comparison against another reference + its query_matched flags
 
 
-def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[], Second | None]]], iou: float,
+def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[NeedsRegions], Second | None]]], iou: float,
             query_kp: np.ndarray | None = None) -> tuple[Report, str]:
     """Multi-reference confirmation: the first of the ``seconds`` (name, comparison against another
     reference, with the query keypoints it found statically matched or None) that compares ``ok`` keeps
     the regions it ``confirmed``; returns the report and that reference's name ("" when none could be
     compared: one reference is all there is, the regions stand). A comparison may return None (its
-    reference could not be read). ``query_kp``: the query's keypoints (query pixels)."""
+    reference could not be read). ``query_kp``: the query's keypoints (query pixels). Each comparison is
+    called with ``NeedsRegions`` of the report's regions (``Pipeline.compare``'s ``regions_needed``)."""
+    need = NeedsRegions(report.regions, query_kp)
     for name, run in seconds:
-        out = run()
+        out = run(need)
         if out is None:
             continue
         second, matched = out
@@ -156,7 +185,7 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
     comparison and on the confirmation. ``benchmarks/bench_frame_cost.py`` times this same call."""
     backend = pipeline.backend.name
 
-    def compare(kf: messages.Keyframe) -> Second:
+    def compare(kf: messages.Keyframe, needed: NeedsRegions | None = None) -> Second:
         ref = decode(kf)
         if ref is None:
             return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
@@ -164,6 +193,8 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
         kw: dict[str, Any] = {"ref_dense": kf.dense} if use_dense and kf.dense is not None else {}  # saves a pass
         if use_method and reply.method:  # calibrated on the clean run (detector.calibrate.check_method)
             kw["method"] = reply.method
+        if needed is not None:
+            kw["regions_needed"] = needed
         rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps, **kw)
         return rep, getattr(trace, "query_matched", None)
 
@@ -172,8 +203,8 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
     t_compare = (time.perf_counter() - t0) * 1e3
     confirmed_by = ""
     if confirm_iou is not None and report.status == "ok" and report.regions and len(reply.candidates) >= 2:
-        report, confirmed_by = confirm(report, ((o.keyframe_id, lambda o=o: compare(o)) for o in reply.candidates[1:]),
-                                       confirm_iou, qf.keypoints)
+        report, confirmed_by = confirm(report, ((o.keyframe_id, lambda need, o=o: compare(o, need))
+                                                for o in reply.candidates[1:]), confirm_iou, qf.keypoints)
     return report, confirmed_by, t_compare, (time.perf_counter() - t0) * 1e3 - t_compare
 
 

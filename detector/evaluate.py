@@ -313,16 +313,17 @@ def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: A
     other references by pose."""
     from detector.compare import confirm
 
-    def against(key: Any, load: Callable[[], np.ndarray]) -> Any:
+    def against(key: Any, load: Callable[[], np.ndarray], need: Any) -> Any:
         try:
             img, feats = cached(key, load)
         except DatasetError:
             return None
-        rep, trace = pipeline.compare_traced(img, query, ref_feats=feats, query_feats=q_feats, delta=delta, **mkw)
+        rep, trace = pipeline.compare_traced(img, query, ref_feats=feats, query_feats=q_feats, delta=delta,
+                                             regions_needed=need, **mkw)
         return rep, getattr(trace, "query_matched", None)
 
-    return confirm(report, ((str(k[1]), lambda k=k, ld=ld: against(k, ld)) for k, ld in job.others), iou,
-                   None if q_feats is None else q_feats.keypoints)
+    return confirm(report, ((str(k[1]), lambda need, k=k, ld=ld: against(k, ld, need)) for k, ld in job.others),
+                   iou, None if q_feats is None else q_feats.keypoints)
 
 
 def make_pipeline(conf: dict[str, Any]) -> Any:

@@ -18,6 +18,7 @@ One class, ``HomographyMethod``, holds the pipeline's configuration and segmente
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -94,8 +95,9 @@ class HomographyMethod:
 
     def compare(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, ov: Any,
                 all_matches: Matches | None, fields: dict[str, Any], timings: dict[str, float], trace: Trace,
-                eps: float | None) -> Report:
-        """Regions of ``query`` against ``ref`` given their overlap ``ov`` (``detector.overlap``)."""
+                eps: float | None, regions_needed: Callable[[Any, np.ndarray], bool] | None = None) -> Report:
+        """Regions of ``query`` against ``ref`` given their overlap ``ov`` (``detector.overlap``);
+        ``regions_needed`` as for ``Pipeline.compare``."""
         c = self.conf
         qw, qh = qf.image_size
         if c["guided"] and ov.homography is not None and all_matches is not None:
@@ -104,6 +106,8 @@ class HomographyMethod:
         q_matched = np.zeros(len(qf), bool)
         q_matched[ov.matches.query] = True
         trace.query_matched = q_matched
+        if regions_needed is not None and not regions_needed(fields.get("overlap"), q_matched):
+            return Report(status="ok", regions=[], **fields)
         q_in = lookup(ov.mask, qf.keypoints).astype(bool)
         q_unm = q_in & ~q_matched  # unmatched query points in the overlap: the evidence of an added object
 

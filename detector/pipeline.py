@@ -50,6 +50,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,6 +64,9 @@ from detector.regions import DEFAULT_CONF as REGIONS_CONF
 from fleet.conf import ConfigError, merge_conf
 from fleet.features import DenseFeatures
 from fleet.report import Region, Report, cannot_compare
+
+# (overlap polygon in query px or None, the query keypoints' matched flags) → are the regions needed?
+RegionsNeeded = Callable[[Any, np.ndarray], bool]
 
 log = logging.getLogger(__name__)
 
@@ -395,7 +399,8 @@ class Pipeline:
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                 query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
-                ref_dense: DenseFeatures | None = None, method: str | None = None) -> Report:
+                ref_dense: DenseFeatures | None = None, method: str | None = None,
+                regions_needed: RegionsNeeded | None = None) -> Report:
         """Compare ``query_image`` with ``ref_image`` (BGR/grey arrays or paths); see the module docstring.
 
         ``delta`` / ``eps``: the camera's calibrated Δ and DBSCAN eps (the store's); None = the configured ones.
@@ -403,12 +408,18 @@ class Pipeline:
         reference's map instead of running the network on it (the same map).
         ``method``: the camera's calibrated method (``detector.calibrate.check_method``): "homography" runs
         the homography method when this pipeline's method is ``parallax``; None / "" = the configured one.
-        The ``paper`` method is never switched (it stays the paper's)."""
-        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense, method)[0]
+        The ``paper`` method is never switched (it stays the paper's).
+        ``regions_needed(overlap, query_matched)``: asked once the overlap polygon and the query's matched
+        flags are known; False stops the comparison there with an ``ok`` report without regions (the
+        multi-reference confirmation needs a second comparison's regions only for some boxes:
+        ``detector.compare.NeedsRegions``)."""
+        return self.compare_traced(ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense, method,
+                                   regions_needed)[0]
 
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                        query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
-                       ref_dense: DenseFeatures | None = None, method: str | None = None) -> tuple[Report, Trace]:
+                       ref_dense: DenseFeatures | None = None, method: str | None = None,
+                       regions_needed: RegionsNeeded | None = None) -> tuple[Report, Trace]:
         """``compare`` plus the intermediate results (for the panel)."""
         c = self.conf
         if method not in (None, "", "homography", "parallax"):
@@ -479,7 +490,7 @@ class Pipeline:
 
         t_cmp = time.perf_counter()
         report = self._compare_matched(ref, query, ref_feats, query_feats, matches, fields, timings, trace,
-                                       all_matches, eps, c)
+                                       all_matches, eps, c, regions_needed)
         timings["compare"] = (time.perf_counter() - t_cmp) * 1e3
         timings["total"] = (time.perf_counter() - t_all) * 1e3
         report.timings_ms = timings
@@ -490,7 +501,7 @@ class Pipeline:
     def _compare_matched(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features,
                          matches: Matches, fields: dict[str, Any], timings: dict[str, float],
                          trace: Trace, all_matches: Matches | None = None, eps: float | None = None,
-                         conf: dict[str, Any] | None = None) -> Report:
+                         conf: dict[str, Any] | None = None, regions_needed: RegionsNeeded | None = None) -> Report:
         from detector.overlap import compute_overlap
 
         c = self.conf if conf is None else conf
@@ -519,13 +530,13 @@ class Pipeline:
             static, _, on_plane = static_matches(rf, qf, all_matches if all_matches is not None else matches,
                                                  matches, ov.homography, float(c["ransac_px"]))
             if (float(on_plane.mean()) if len(static) else 0.0) < c["planar_share"]:
-                return self._compare_parallax(ref, query, rf, qf, static, ov, fields, timings, trace)
+                return self._compare_parallax(ref, query, rf, qf, static, ov, fields, timings, trace, regions_needed)
             # one homography explains the static scene (a plane, a pure rotation): no parallax to guard
             # against, and the homography method's recall-oriented regions apply
         from detector.homography import HomographyMethod
 
         return HomographyMethod(c, self.segmenter).compare(ref, query, rf, qf, ov, all_matches, fields, timings,
-                                                           trace, eps)
+                                                           trace, eps, regions_needed)
 
     def _dense(self, image: np.ndarray) -> Any:
         """The backend's dense map of ``image``, kept for the last few images: the detector service and
@@ -550,7 +561,8 @@ class Pipeline:
                 self._dense_cache.popitem(last=False)
 
     def _compare_parallax(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, static: Matches,
-                          ov: Any, fields: dict[str, Any], timings: dict[str, float], trace: Trace) -> Report:
+                          ov: Any, fields: dict[str, Any], timings: dict[str, float], trace: Trace,
+                          regions_needed: RegionsNeeded | None = None) -> Report:
         """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
         from detector.evidence import keypoint_status, photometric, warp_reference
         from detector.regions import propose, suppress, verify
@@ -558,6 +570,12 @@ class Pipeline:
 
         c = self.conf
         qh, qw = query.shape[:2]
+        if regions_needed is not None:
+            q_matched = np.zeros(len(qf), bool)
+            q_matched[static.query] = True  # what keypoint_status finds below ("matched" = a static match)
+            if not regions_needed(fields.get("overlap"), q_matched):
+                trace.query_matched = q_matched
+                return Report(status="ok", regions=[], **fields)
         t = time.perf_counter()
         q_dense, r_dense = self._dense(query), self._dense(ref)
         timings["dense"] = (time.perf_counter() - t) * 1e3

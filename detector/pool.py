@@ -230,16 +230,19 @@ class WorkerPipeline:
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                 query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
-                ref_dense: DenseFeatures | None = None, method: str | None = None) -> Report:
-        return self._call("compare", ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense, method)
+                ref_dense: DenseFeatures | None = None, method: str | None = None,
+                regions_needed: Any = None) -> Report:
+        return self._call("compare", ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense, method,
+                          regions_needed)
 
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                        query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
-                       ref_dense: DenseFeatures | None = None, method: str | None = None
-                       ) -> tuple[Report, LightTrace]:
-        """``Pipeline.compare_traced`` in the worker; the trace comes back as a ``LightTrace``."""
+                       ref_dense: DenseFeatures | None = None, method: str | None = None,
+                       regions_needed: Any = None) -> tuple[Report, LightTrace]:
+        """``Pipeline.compare_traced`` in the worker; the trace comes back as a ``LightTrace``.
+        ``regions_needed`` travels pickled (``detector.compare.NeedsRegions`` is a plain object)."""
         return self._call("compare_traced", ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense,
-                          method)
+                          method, regions_needed)
 
     def cpu_ms(self) -> float:
         """CPU ms the worker process has spent in calls so far (differences give one frame's cost)."""

@@ -295,7 +295,7 @@ class DiffPipeline:
                       image_size=(query_img.shape[1], query_img.shape[0]))
 
     def compare_traced(self, ref_img: Any, query_img: Any, ref_feats: Any, query_feats: Any, delta: float,
-                       eps: float | None = None) -> Any:
+                       eps: float | None = None, regions_needed: Any = None) -> Any:
         return self.compare(ref_img, query_img, ref_feats, query_feats, delta, eps), None  # no keypoint trace
 
 
@@ -329,7 +329,7 @@ class MethodPipeline(DiffPipeline):
         return msgspec.structs.replace(rep, regions=[msgspec.structs.replace(r, score=0.5) for r in rep.regions])
 
     def compare_traced(self, ref_img: Any, query_img: Any, ref_feats: Any, query_feats: Any, delta: float,
-                       eps: float | None = None, method: str | None = None) -> Any:
+                       eps: float | None = None, method: str | None = None, regions_needed: Any = None) -> Any:
         return self.compare(ref_img, query_img, ref_feats, query_feats, delta, eps, method), None
 
 

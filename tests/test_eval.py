@@ -60,7 +60,8 @@ class DiffDetector:
         return Report(status="ok", regions=regions, delta=float(delta or 0), backend="diff", image_size=(w, h),
                       timings_ms={"diff": 1.0})
 
-    def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None):
+    def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None,
+                       regions_needed=None):
         return self.compare(ref_image, query_image, ref_feats, query_feats, delta), None  # no keypoint trace
 
 
@@ -153,7 +154,8 @@ class MethodDetector(DiffDetector):
                          backend=rep.backend, image_size=rep.image_size)
         return rep
 
-    def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, method=None):
+    def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, method=None,
+                       regions_needed=None):
         return self.compare(ref_image, query_image, ref_feats, query_feats, delta, method=method), None
 
 

@@ -101,3 +101,39 @@ def test_the_calibrated_method_override_runs_the_homography_method(pipeline, ban
     assert pipeline.conf["method"] == "parallax"  # the override changed no setting
     with pytest.raises(ConfigError, match="method override"):
         pipeline.compare(ref, query, method="magic")
+
+
+def test_a_second_comparison_stops_before_its_regions_when_they_cannot_change_the_verdict(pipeline, bank):
+    """The multi-reference confirmation refutes a region only where the second reference sees it and holds
+    its content; an added object's content is in no reference without it, so the second comparison's own
+    regions cannot matter and it stops after matching — with the overlap and the matched flags of the full
+    comparison, and the same confirmed report (the slow half is not run)."""
+    import pickle
+
+    from detector.compare import NeedsRegions, confirm
+
+    ref, _ = _view(_scene(False, bank), 0.0)
+    second, _ = _view(_scene(False, bank), 0.1)
+    query, _ = _view(_scene(True, bank), 0.2)
+    first, tr_first = pipeline.compare_traced(ref, query)
+    assert first.status == "ok" and first.regions
+    need = pickle.loads(pickle.dumps(NeedsRegions(first.regions, tr_first.query_kp)))  # it travels to workers
+    for method in (None, "homography"):
+        full, tr_full = pipeline.compare_traced(second, query, method=method)
+        assert full.status == "ok" and full.regions  # the second view shows the new object too
+        asked = []
+        stop, tr_stop = pipeline.compare_traced(second, query, method=method,
+                                                regions_needed=lambda o, m, asked=asked: asked.append((o, m)) or False)
+        assert len(asked) == 1 and stop.status == "ok" and stop.regions == []
+        assert stop.overlap == full.overlap and np.array_equal(tr_stop.query_matched, tr_full.query_matched)
+        go, _ = pipeline.compare_traced(second, query, method=method, regions_needed=lambda o, m: True)
+        assert [(r.bbox, r.kind, r.score) for r in go.regions] == [(r.bbox, r.kind, r.score) for r in full.regions]
+        assert not need(full.overlap, tr_full.query_matched)  # the second view does not hold the new object
+
+        def run(n, method=method, regions=True):
+            rep, tr = pipeline.compare_traced(second, query, method=method, regions_needed=n if regions else None)
+            return rep, tr.query_matched
+
+        early = confirm(first, [("second", run)], 0.1, tr_first.query_kp)
+        whole = confirm(first, [("second", lambda n: run(n, regions=False))], 0.1, tr_first.query_kp)
+        assert early == whole and early[1] == "second" and early[0].regions == first.regions

@@ -150,7 +150,7 @@ def test_confirmation_takes_the_first_reference_that_compares():
     calls = []
 
     def run(name, rep):
-        return name, lambda: calls.append(name) or (None if rep is None else (rep, None))
+        return name, lambda _need: calls.append(name) or (None if rep is None else (rep, None))
 
     out, by = confirm(first, [run("blurred", cannot_compare("too few matches")), run("unreadable", None),
                               run("good", ok), run("never", ok)], 0.1)
@@ -177,10 +177,10 @@ def test_a_region_stands_unless_the_other_reference_holds_its_content():
                   np.float32)
     matched = np.array([True] * 8 + [False] * 8)  # the first box's content is in the second reference
     second = Report(status="ok", regions=[])
-    out, by = confirm(first, [("other", lambda: (second, matched))], 0.1, kp)
+    out, by = confirm(first, [("other", lambda _need: (second, matched))], 0.1, kp)
     assert by == "other" and out.regions == first.regions[1:]
     # without the evidence (a pipeline that gives no trace), every seen region needs a confirming region
-    assert confirm(first, [("other", lambda: (second, None))], 0.1, kp)[0].regions == []
+    assert confirm(first, [("other", lambda _need: (second, None))], 0.1, kp)[0].regions == []
     # a box with too few keypoints to tell is refutable as before
     few = np.array([[10, 10], [20, 20]], np.float32)
     assert confirmed(first.regions, [], 0.1, (), content_present(first.regions, few, np.array([False, False]))) == []
