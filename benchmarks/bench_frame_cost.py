@@ -19,7 +19,11 @@ preset``: always the preset's). One torch / OpenCV thread; CPU time of this thre
 The two paths alternate frame by frame (machine load hits both alike), and their reports are compared:
 they must be identical (the speed-up changes no output). One OpenCV SIFT extraction of the same frame is
 timed beside them, because hosts of this machine kind differ by 2.5× (issue 10): the 120 ms target is
-about 1.7× one SIFT extraction on the host that set it. Prints a markdown table and the ✓/✗ line.
+about 1.7× one SIFT extraction on the host that set it. Prints a markdown table and the ✓/✗ line, and
+how many of the confirmation's second comparisons stopped after matching (``detector.compare.NeedsRegions``).
+``--onnx`` adds the fast path with XFeat's network in ONNX Runtime (``runtime = "onnxruntime"``, the
+``[onnx]`` extra; the store and the other two paths then run torch), its reports compared with the torch
+fast path's.
 """
 
 from __future__ import annotations
