@@ -332,7 +332,7 @@ class XFeatLighterGlue(_LightGlueBackend):
         "bf16": False,
         "device": "auto",  # "auto" (CUDA when torch sees a GPU) | "cpu" | "cuda" (detector.runtime)
         # XFeat's network in "torch" or "onnxruntime" (the [onnx] extra, CPU and fp32 only: less CPU per
-        # extraction, the same keypoints with descriptors ~1e-5 apart, so matches and regions may differ a little;
+        # extraction, the same keypoints with descriptors within 1e-3, so matches and regions may differ a little;
         # BENCHMARKS.md, "XFeat in ONNX Runtime"); "auto": ONNX Runtime where it is installed and fits (detector.ort)
         "runtime": "torch",
         "threads": 0,  # torch intra-op threads (process-wide); 0 = torch's default
