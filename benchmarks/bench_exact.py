@@ -47,47 +47,24 @@ def cpu_ms(fn: Callable[[], Any], rounds: int) -> float:
 def register_whole(rf: Any, qf: Any, static: Any, hmat: np.ndarray, q_dense: Any, r_dense: Any, k: int,
                    radius: float, smooth: int) -> tuple[np.ndarray, np.ndarray]:
     """The registration before the rewrite: the offsets and the whole evidence map (0 outside the reference)."""
-    import cv2
-    from scipy.spatial import cKDTree
+    from detector.registration import CellEvidence, hypotheses, query_cells, sample_dense, smoothed
 
-    from detector.registration import CELL, CellEvidence, cell_centres, sample_dense
-
-    qw, qh = qf.image_size
-    cc = cell_centres(q_dense.size)
-    gh, gw = cc.shape[:2]
     h_inv = np.linalg.inv(hmat)
-    flat = cc.reshape(-1, 2) / np.array([q_dense.size[0] / qw, q_dense.size[1] / qh])
-    base = cv2.perspectiveTransform(flat.reshape(-1, 1, 2), h_inv).reshape(-1, 2)
+    flat, base, valid = query_cells(rf, qf, q_dense.size, h_inv)
+    gh, gw = valid.shape
     rw, rh = rf.image_size
-    valid = ((base[:, 0] >= 0) & (base[:, 0] < rw) & (base[:, 1] >= 0) & (base[:, 1] < rh)).reshape(gh, gw)
-    hyps = [base]
-    if len(static) and k > 0:
-        qk = qf.keypoints[static.query].astype(np.float64)
-        rk = rf.keypoints[static.ref].astype(np.float64)
-        res = rk - cv2.perspectiveTransform(qk.reshape(-1, 1, 2), h_inv).reshape(-1, 2)
-        kk = min(k, len(qk))
-        dist, idx = cKDTree(qk).query(flat, k=kk)
-        dist, idx = dist.reshape(len(flat), kk), idx.reshape(len(flat), kk)
-        for j in range(kk):
-            o = res[idx[:, j]].copy()
-            o[dist[:, j] > radius] = 0.0
-            hyps.append(base + o)
-    cand = np.stack(hyps, 1)
+    cand, _ = hypotheses(rf, qf, static, h_inv, flat, base, k, radius)
     rs = np.array([r_dense.size[0] / rw, r_dense.size[1] / rh])
     q_feats = q_dense.feats.reshape(q_dense.feats.shape[0], -1)
-    desc, inside = sample_dense(r_dense, cand * rs)
+    desc, inside = sample_dense(r_dense, cand * rs)  # every hypothesis, repeats of H⁻¹ too
     sim = np.einsum("cn,cnk->nk", q_feats, desc)
     sim[~inside] = -1.0
-    chosen = cand[np.arange(len(flat)), sim.argmax(1)] - base
-    offsets = chosen.reshape(gh, gw, 2).astype(np.float32)
-    if smooth > 1:
-        offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(offsets[..., i]), int(smooth)) for i in range(2)], -1)
-    at = base + offsets.reshape(-1, 2)
+    offsets = smoothed(cand[np.arange(len(flat)), sim.argmax(1)] - base, (gh, gw), smooth)
+    at = base + offsets.reshape(-1, 2)  # the evidence of every cell, in one batch
     desc, inside = sample_dense(r_dense, (at[:, None, :] + CellEvidence.JITTER[None]) * rs)
     sim = np.einsum("cn,cnk->nk", q_feats, desc)
     sim[~inside] = -1.0
     evidence = (1.0 - sim.max(1)).reshape(gh, gw).astype(np.float32)
-    assert CELL == 8
     return offsets, np.where(valid, evidence, np.float32(0.0))
 
 

@@ -170,22 +170,25 @@ def static_matches(rf: Features, qf: Features, all_matches: Matches, fit: Matche
     return all_matches.subset(ok), fmat, on_plane[ok]
 
 
-def register(rf: Features, qf: Features, static: Matches, hmat: np.ndarray, q_dense: DenseMap | None,
-             r_dense: DenseMap | None, k: int = 8, radius: float = 96.0, smooth: int = 5) -> Registration:
-    """Per-cell corrections of H from the ``static`` matches (``static_matches``); see the module docstring."""
+def query_cells(rf: Features, qf: Features, grid: tuple[int, int] | None, h_inv: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The query's cells on a dense map of ``grid`` (w, h) px (None: the image cropped to whole cells): their
+    centres in query px [N, 2], H⁻¹ of them in the reference [N, 2], and which lie inside it [h x w]."""
     qw, qh = qf.image_size
-    grid = q_dense.size if q_dense is not None else (qw // CELL * CELL, qh // CELL * CELL)
+    grid = grid or (qw // CELL * CELL, qh // CELL * CELL)
     cc = cell_centres(grid)
-    gh, gw = cc.shape[:2]
-    sx, sy = grid[0] / qw, grid[1] / qh  # query px → grid px
-    h_inv = np.linalg.inv(hmat)
-    flat = cc.reshape(-1, 2) / np.array([sx, sy])  # cell centres in query px
+    flat = cc.reshape(-1, 2) / np.array([grid[0] / qw, grid[1] / qh])  # grid px → query px
     base = cv2.perspectiveTransform(flat.reshape(-1, 1, 2), h_inv).reshape(-1, 2)
     rw, rh = rf.image_size
-    valid = ((base[:, 0] >= 0) & (base[:, 0] < rw) & (base[:, 1] >= 0) & (base[:, 1] < rh)).reshape(gh, gw)
-    offsets = np.zeros((gh, gw, 2), np.float32)
-    if q_dense is None or r_dense is None:
-        return Registration(hmat, static, offsets, None, valid)
+    valid = ((base[:, 0] >= 0) & (base[:, 0] < rw) & (base[:, 1] >= 0) & (base[:, 1] < rh)).reshape(cc.shape[:2])
+    return flat, base, valid
+
+
+def hypotheses(rf: Features, qf: Features, static: Matches, h_inv: np.ndarray, flat: np.ndarray, base: np.ndarray,
+               k: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each cell's counterparts to try in the reference ([N, K+1, 2] px): H⁻¹ of the cell (``base``) and H⁻¹
+    corrected by the residual of each of its ``k`` nearest static matches; and which are not H⁻¹ repeated
+    ([N, K+1] bool: a match beyond ``radius`` gives no correction)."""
     hyps, near = [base], [np.ones(len(flat), bool)]
     if len(static) and k > 0:
         from scipy.spatial import cKDTree
@@ -201,23 +204,41 @@ def register(rf: Features, qf: Features, static: Matches, hmat: np.ndarray, q_de
             near.append(dist[:, j] <= radius)
             o[~near[-1]] = 0.0
             hyps.append(base + o)
-    cand = np.stack(hyps, 1)  # [N, K+1, 2] reference px
+    return np.stack(hyps, 1), np.stack(near, 1)
+
+
+def smoothed(chosen: np.ndarray, grid: tuple[int, int], smooth: int) -> np.ndarray:
+    """The chosen offsets [N, 2] as an [h x w x 2] field, median-filtered over ``smooth`` × ``smooth`` cells.
+
+    The offset field is piecewise smooth: a cell takes the median of its neighbourhood's choices, so an
+    object a few cells wide gets its surroundings' offset (it has no counterpart of its own to choose) and a
+    lone cell whose best hypothesis landed on a look-alike falls back in line."""
+    offsets = chosen.reshape(*grid, 2).astype(np.float32)
+    if smooth > 1:  # OpenCV's float median takes 3 or 5
+        offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(offsets[..., i]), int(smooth)) for i in range(2)], -1)
+    return offsets
+
+
+def register(rf: Features, qf: Features, static: Matches, hmat: np.ndarray, q_dense: DenseMap | None,
+             r_dense: DenseMap | None, k: int = 8, radius: float = 96.0, smooth: int = 5) -> Registration:
+    """Per-cell corrections of H from the ``static`` matches (``static_matches``); see the module docstring."""
+    h_inv = np.linalg.inv(hmat)
+    flat, base, valid = query_cells(rf, qf, q_dense.size if q_dense is not None else None, h_inv)
+    gh, gw = valid.shape
+    rw, rh = rf.image_size
+    offsets = np.zeros((gh, gw, 2), np.float32)
+    if q_dense is None or r_dense is None:
+        return Registration(hmat, static, offsets, None, valid)
+    cand, near = hypotheses(rf, qf, static, h_inv, flat, base, k, radius)
     rs = np.array([r_dense.size[0] / rw, r_dense.size[1] / rh])
     q_feats = q_dense.feats.reshape(q_dense.feats.shape[0], -1)
     # A match beyond ``radius`` gives the cell H⁻¹ itself, already hypothesis 0: only the others are sampled,
     # and the repeats score -1 — argmax keeps the first of equal scores, so the choice is the same.
-    cell, hyp = np.nonzero(np.stack(near, 1))
+    cell, hyp = np.nonzero(near)
     desc, inside = sample_dense(r_dense, cand[cell, hyp] * rs)  # [C, M]
     sim = np.full(cand.shape[:2], -1.0, np.float32)  # [N, K+1]
     sim[cell, hyp] = np.where(inside, np.einsum("cm,cm->m", q_feats[:, cell], desc), np.float32(-1.0))
-    best = sim.argmax(1)
-    chosen = cand[np.arange(len(flat)), best] - base
-    # The offset field is piecewise smooth: a cell takes the median of its neighbourhood's choices, so an
-    # object a few cells wide gets its surroundings' offset (it has no counterpart of its own to choose) and
-    # a lone cell whose best hypothesis landed on a look-alike falls back in line.
-    offsets = chosen.reshape(gh, gw, 2).astype(np.float32)
-    if smooth > 1:  # OpenCV's float median takes 3 or 5
-        offsets = np.stack([cv2.medianBlur(np.ascontiguousarray(offsets[..., i]), int(smooth)) for i in range(2)], -1)
+    offsets = smoothed(cand[np.arange(len(flat)), sim.argmax(1)] - base, (gh, gw), smooth)
     # descriptor evidence at the registered position (±half a cell), not the best of all hypotheses
     evidence = CellEvidence(q_feats, r_dense, base + offsets.reshape(-1, 2), rs, valid)
     return Registration(hmat, static, offsets, evidence, valid)
