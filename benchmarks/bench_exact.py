@@ -1,4 +1,4 @@
-"""Output-preserving rewrites of four hot spots, each against what it replaced (a benchmark, not a test).
+"""Output-preserving rewrites of five hot spots, each against what it replaced (a benchmark, not a test).
 
     python benchmarks/bench_exact.py ../shared/data/obchange_livingarea [--frames 12] [--rounds 5]
 
@@ -13,7 +13,10 @@ it records the inputs of the rewritten steps and times both versions on them (CP
 - the registration (``detector.registration.register``): every hypothesis sampled and the whole
   descriptor-evidence map computed (``register_whole`` below, the code until 2026-12-17), against the
   hypotheses that repeat H⁻¹ skipped and the evidence of only the cells the verification read in that
-  comparison (``CellEvidence``); identical = the same offsets and the same evidence in every cell read.
+  comparison (``CellEvidence``); identical = the same offsets and the same evidence in every cell read;
+- XFeat's non-maximum suppression of its keypoint heatmap, every image the comparisons extract: kornia's
+  ``XFeat._nms`` (``nms2d``: 24 shifted comparisons) against one OpenCV dilation and a strictness check at
+  the candidates (``detector.learned.strict_maxima``).
 
 Each line says whether the two versions gave identical results on every recorded input (bit for bit).
 """
@@ -77,8 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import torch
     import torch.nn.functional as F
+    from kornia.feature import XFeat
     from skimage.morphology import h_maxima as sk_h_maxima
 
+    import detector.learned as learned
     import detector.regions as regions
     import detector.registration as registration
     from detector.evaluate import build_jobs, default_conf
@@ -113,10 +118,18 @@ def main(argv: list[str] | None = None) -> int:
         return ours_h_maxima(img, h)
 
     pipe = Pipeline("default")
+    model = pipe.backend._extractor  # kornia's XFeat, its ``_nms`` replaced by ``learned._xfeat_nms``
+    heatmaps: list[tuple[torch.Tensor, float, int]] = []
+
+    def spy_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) -> torch.Tensor:
+        heatmaps.append((x.clone(), threshold, kernel_size))
+        return learned._xfeat_nms(x, threshold, kernel_size)
+
     jobs, _, _ = build_jobs(load_dataset(args.dataset), dict(default_conf))
     jobs = [j for j in jobs if j.load_ref is not None][: args.frames]
     F.grid_sample, regions.h_maxima = spy_grid_sample, spy_h_maxima
     registration.register, registration.CellEvidence.__getitem__ = spy_register, spy_getitem
+    model._nms = spy_nms
     try:
         for job in jobs:
             query = job.load_query()
@@ -125,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         F.grid_sample, regions.h_maxima = grid_sample, ours_h_maxima
         registration.register, registration.CellEvidence.__getitem__ = ours_register, ours_getitem
+        model._nms = learned._xfeat_nms
     samples = [s for s in samples if s.shape[1] > 10_000]  # the registration's, not XFeat's keypoint sampling
 
     def torch_norm(x: np.ndarray) -> np.ndarray:
@@ -158,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
          lambda x: hashlib.blake2b(np.ascontiguousarray(x).data, digest_size=16).digest(), lambda x: _digest(x)),
         ("the registration, offsets and the evidence read (per comparison)",
          [r for r in registrations if r[0][4] is not None and r[0][5] is not None], register_before, register_now),
+        ("XFeat's non-maximum suppression of the keypoint heatmap (per image)", heatmaps,
+         lambda a: XFeat._nms(*a), lambda a: learned._xfeat_nms(*a)),
     ]
     print(f"`python benchmarks/bench_exact.py {args.dataset} --frames {len(jobs)} --rounds {args.rounds}`: "
           f"{len(jobs)} comparisons, one thread, CPU ms (median over inputs of each input's median)\n")
@@ -169,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         t_before = statistics.median(cpu_ms(lambda x=x, f=before: f(x), args.rounds) for x in inputs)
         t_now = statistics.median(cpu_ms(lambda x=x, f=now: f(x), args.rounds) for x in inputs)
-        ok = "–" if "key" in name else ("yes" if all(same(before(x), now(x)) for x in inputs) else "NO")
+        ok = ("–" if name.startswith("dense-cache key")  # a different hash: nothing to compare
+              else "yes" if all(same(before(x), now(x)) for x in inputs) else "NO")
         print(f"| {name} | {len(inputs)} | {t_before:.1f} ms | {t_now:.1f} ms | {ok} |")
     return 0
 

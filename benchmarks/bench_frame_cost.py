@@ -23,7 +23,8 @@ about 1.7× one SIFT extraction on the host that set it. Prints a markdown table
 how many of the confirmation's second comparisons stopped after matching (``detector.compare.NeedsRegions``).
 ``--onnx`` adds the fast path with XFeat's network in ONNX Runtime (``runtime = "onnxruntime"``, the
 ``[onnx]`` extra; the store and the other two paths then run torch), its reports compared with the torch
-fast path's.
+fast path's. ``--contiguous`` adds the fast path as it was before XFeat's weights went channels_last and its
+non-maximum suppression to OpenCV (``detector.learned.strict_maxima``), so both are measured in one process.
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", choices=("store", "preset"), default="store",
                     help="the comparison method: the one the store calibrated for the camera on the clean run (as "
                          "the service's default [detector] method = \"store\"), or always the preset's")
+    ap.add_argument("--contiguous", action="store_true",
+                    help="also the fast path as it was before channels_last and the OpenCV non-maximum suppression: "
+                         "XFeat's weights contiguous, kornia's nms2d (reports compared with the fast path's)")
     ap.add_argument("--onnx", action="store_true",
                     help="also the fast path with XFeat's network in ONNX Runtime (backend runtime = \"onnxruntime\", "
                          "the [onnx] extra); its reports are compared with the torch fast path's")
@@ -89,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.onnx:
         paths["onnx"] = Pipeline(conf.detector.preset, backend=get_backend(
             args.backend, {**st.pipeline.backend.conf, "threads": 1, "runtime": "onnxruntime"}))
+    if args.contiguous:
+        from kornia.feature import XFeat
+
+        before = get_backend(args.backend, {**st.pipeline.backend.conf, "threads": 1, "channels_last": False})
+        before._extractor._nms = XFeat._nms
+        paths["contiguous"] = Pipeline(conf.detector.preset, backend=before)
     jobs = []
     for f in frames[:: max(1, len(frames) // args.frames)][: args.frames]:
         base = interpolate(poses, f.stamp, max_gap=1.0)
@@ -120,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
 
     compare_mod.NeedsRegions.__call__ = counting
     cpu = {k: [np.inf] * len(jobs) for k in (*paths, "sift")}
-    same = same_onnx = 0
+    same = same_onnx = same_contiguous = 0
     for _ in range(max(1, args.rounds)):
         for i, (img, reply) in enumerate(jobs):
             reps = {}
@@ -133,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             cpu["sift"][i] = min(cpu["sift"][i], (time.thread_time() - c0) * 1e3)
             same += reps["slow"] == reps["fast"]
             same_onnx += "onnx" in reps and reps["onnx"] == reps["fast"]
+            same_contiguous += "contiguous" in reps and reps["contiguous"] == reps["fast"]
     n = len(jobs) * max(1, args.rounds)
     chosen = {r.method for _, r in jobs}
     preset_s = f"the preset's ({conf.detector.preset})"
@@ -144,10 +155,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(jobs)} frames × {args.rounds} rounds, backend {be.name} {be.settings()}, one thread, "
           f"load average {os.getloadavg()[0]:.2f}; method {method}; reports identical in {same} of {n} frame runs"
           + (f"; the ONNX Runtime path's reports equal to the torch fast path's in {same_onnx} of {n}" if args.onnx
+             else "")
+          + (f"; the contiguous path's reports equal to the fast path's in {same_contiguous} of {n}" if args.contiguous
              else "") + f"; second comparisons (confirmation) stopped after matching in {asked[False]} of "
           f"{asked[False] + asked[True]}\n")
     print("| path | CPU ms / frame, median | mean | ÷ one SIFT extraction (median) |\n|---|---|---|---|")
     labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"),
+              ("contiguous", "fast path, XFeat's weights contiguous and kornia's NMS (before)"),
               ("onnx", "fast path, XFeat in ONNX Runtime"), ("sift", "one OpenCV SIFT extraction"))
     for k, label in labels:
         if k not in cpu:

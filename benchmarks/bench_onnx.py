@@ -5,15 +5,18 @@
 
 The backbone (``kornia.feature.XFeat.net``, the registry weights) is exported once with torch's TorchScript
 ONNX exporter (opset 17, fixed 640×480 input) and run by ONNX Runtime's CPU execution provider with one
-intra-op thread, beside torch eager in fp32 and under bfloat16 autocast, one thread, on four generated
-640×480 frames; CPU time of the call (median per round). The largest difference of the dense descriptor
-output against torch fp32 is printed. The backend's ``runtime = "onnxruntime"`` (``detector.ort``) runs the
-same export inside ``extract``; its cost in the service's own call is ``bench_frame_cost.py --onnx``.
+intra-op thread, beside torch eager in fp32 with the weights in channels_last (the backend's default,
+``channels_last = true``) and in the contiguous layout, and under bfloat16 autocast, one thread, on four
+generated 640×480 frames; CPU time of the call (median per round). The largest differences of the dense
+descriptor output against torch fp32 contiguous are printed. The backend's ``runtime = "onnxruntime"``
+(``detector.ort``) runs the same export inside ``extract``; its cost in the service's own call is
+``bench_frame_cost.py --onnx``.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import tempfile
 import time
@@ -42,25 +45,26 @@ def main(argv: list[str] | None = None) -> int:
     from detector.synth import make_pair
 
     be = get_backend("xfeat-lighterglue", {"threads": 1, "device": "cpu"})
-    net = be._extractor.net.eval()
+    net = be._extractor.net.eval()  # channels_last (the default)
+    flat = copy.deepcopy(net).to(memory_format=torch.contiguous_format)
     scenes = ("astronaut", "coffee", "chelsea", "procedural")
     tensors = [be._prepare(make_pair("added", scene=s, seed=i, size=(640, 480)).query, rgb=False)[0]
                for i, s in enumerate(scenes)]
     with tempfile.TemporaryDirectory() as d:
         path = str(Path(d) / "xfeat_backbone.onnx")
-        torch.onnx.export(net, (tensors[0],), path, input_names=["x"], output_names=["feats", "kpts", "heat"],
+        torch.onnx.export(flat, (tensors[0],), path, input_names=["x"], output_names=["feats", "kpts", "heat"],
                           opset_version=17, dynamo=False)
         so = ort.SessionOptions()
         so.intra_op_num_threads = so.inter_op_num_threads = 1
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
 
-    def torch_ms(bf16: bool) -> float:
+    def torch_ms(model: torch.nn.Module, bf16: bool = False) -> float:
         out = []
         for t in tensors:
             c = time.thread_time()
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                net(t)
+                model(t)
             out.append((time.thread_time() - c) * 1e3)
         return float(np.median(out))
 
@@ -72,18 +76,21 @@ def main(argv: list[str] | None = None) -> int:
             out.append((time.process_time() - c) * 1e3)
         return float(np.median(out))
 
-    rows = [(torch_ms(False), torch_ms(True), ort_ms()) for _ in range(max(1, args.rounds))]
+    rows = [(torch_ms(flat), torch_ms(net), torch_ms(flat, True), ort_ms()) for _ in range(max(1, args.rounds))]
     with torch.inference_mode():
-        ref = net(tensors[-1])[0].numpy()
+        ref = flat(tensors[-1])[0].numpy()
+        diff_cl = float(np.abs(net(tensors[-1])[0].numpy() - ref).max())
     diff = float(np.abs(sess.run(None, {"x": tensors[-1].numpy()})[0] - ref).max())
     import os
 
     print(f"`python benchmarks/bench_onnx.py --rounds {args.rounds}`: onnxruntime {ort.__version__}, torch "
           f"{torch.__version__}, one thread, load average {os.getloadavg()[0]:.2f}; CPU ms per 640×480 frame\n")
-    print("| round | torch fp32 | torch bf16 autocast | ONNX Runtime fp32 |\n|---|---|---|---|")
-    for i, (a, b, c) in enumerate(rows, 1):
-        print(f"| {i} | {a:.1f} | {b:.1f} | {c:.1f} |")
-    print(f"\nlargest |ONNX Runtime − torch fp32| of the dense descriptors: {diff:.2e}")
+    print("| round | torch fp32 contiguous | torch fp32 channels_last | torch bf16 autocast | ONNX Runtime fp32 |\n"
+          "|---|---|---|---|---|")
+    for i, (a, b, c, d) in enumerate(rows, 1):
+        print(f"| {i} | {a:.1f} | {b:.1f} | {c:.1f} | {d:.1f} |")
+    print(f"\nlargest difference of the dense descriptors from torch fp32 contiguous: channels_last {diff_cl:.2e}, "
+          f"ONNX Runtime {diff:.2e}")
     return 0
 
 

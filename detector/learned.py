@@ -122,6 +122,47 @@ def _lightglue_state(state: dict[str, Any], n_layers: int, prefix: str = "") -> 
     return out
 
 
+def strict_maxima(heatmap: np.ndarray, kernel: int, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns (row-major order) of the pixels of ``heatmap`` [H x W] above ``threshold`` that are
+    greater than every other pixel of the ``kernel`` × ``kernel`` window around them, the window inside the map.
+
+    This is kornia's ``nms2d`` (strict local maxima, the border ``kernel // 2`` wide never a maximum), which
+    XFeat's detection calls on every frame: on CPU kornia compares 24 shifted copies of the 640×480 map
+    (~25 ms per frame here). One OpenCV dilation gives the window maxima, the few thousand pixels that reach
+    theirs are the candidates, and only at them are the neighbours compared for strictness (ties): the same
+    positions to the bit (``tests/test_learned.py``) in about a third of the time."""
+    import cv2
+
+    r = kernel // 2
+    x = np.ascontiguousarray(heatmap, np.float32)
+    m = x >= cv2.dilate(x, np.ones((kernel, kernel), np.uint8))
+    m &= x > threshold
+    m[:r], m[x.shape[0] - r:], m[:, :r], m[:, x.shape[1] - r:] = False, False, False, False
+    ys, xs = np.nonzero(m)
+    v = x[ys, xs]
+    keep = np.ones(len(ys), bool)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            if dy or dx:
+                keep &= x[ys + dy, xs + dx] < v
+    return ys[keep], xs[keep]
+
+
+def _xfeat_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) -> torch.Tensor:
+    """kornia ``XFeat._nms``'s contract ((B, N, 2) integer x, y positions, rows padded with −1) by
+    ``strict_maxima``; on CUDA kornia's own (its pooled path is the fast one there)."""
+    import kornia.feature as KF
+    import torch
+
+    if x.is_cuda:
+        return KF.XFeat._nms(x, threshold, kernel_size)
+    found = [strict_maxima(x[b, 0].float().numpy(), kernel_size, threshold) for b in range(x.shape[0])]
+    out = torch.full((x.shape[0], max((len(ys) for ys, _ in found), default=0), 2), -1, dtype=torch.long)
+    for b, (ys, xs) in enumerate(found):
+        out[b, :len(ys)] = torch.from_numpy(np.stack([xs, ys], -1))
+    return out
+
+
 class _LightGlueBackend(Backend):
     """A kornia detector/descriptor followed by a LightGlue-family matcher, both built once per instance.
 
@@ -331,10 +372,14 @@ class XFeatLighterGlue(_LightGlueBackend):
         # 58 ms, match 120 vs 109 ms, bench_levers.py) and moved the default's real-set results (BENCHMARKS.md)
         "bf16": False,
         "device": "auto",  # "auto" (CUDA when torch sees a GPU) | "cpu" | "cuda" (detector.runtime)
-        # XFeat's network in "torch" or "onnxruntime" (the [onnx] extra, CPU and fp32 only: less CPU per
-        # extraction, the same keypoints with descriptors within 1e-3, so matches and regions may differ a little;
-        # BENCHMARKS.md, "XFeat in ONNX Runtime"); "auto": ONNX Runtime where it is installed and fits (detector.ort)
+        # XFeat's network in "torch" or "onnxruntime" (the [onnx] extra, CPU and fp32 only: the same keypoints
+        # with descriptors within 1e-3, so matches and regions may differ a little; less CPU than torch with
+        # contiguous weights, the same as with channels_last: BENCHMARKS.md, "XFeat in ONNX Runtime" and "XFeat's
+        # backbone in channels_last"); "auto": ONNX Runtime where it is installed and fits (detector.ort)
         "runtime": "torch",
+        # the torch network's weights in channels_last, oneDNN's fast convolution layout: the same keypoints,
+        # descriptors equal to ~1e-5, backbone 88–104 → 67–70 ms per 640×480 frame in fp32 (bench_onnx.py)
+        "channels_last": True,
         "threads": 0,  # torch intra-op threads (process-wide); 0 = torch's default
         "depth_confidence": -1,  # LightGlue early stopping; -1 disables (LighterGlue was tuned without)
         "width_confidence": 0.95,  # LightGlue point pruning; -1 disables
@@ -391,6 +436,11 @@ class XFeatLighterGlue(_LightGlueBackend):
         self.runtime = resolve_runtime(self.conf["runtime"], self.device, self.bf16)
         if self.runtime == "onnxruntime":  # kornia's pre- and post-processing stay torch's
             model.net = OrtModule(model.net, "xfeat", ("feats", "keypoints", "heatmap"), int(self.conf["threads"]))
+        elif self.conf["channels_last"]:
+            import torch
+
+            model.net = model.net.to(memory_format=torch.channels_last)
+        model._nms = _xfeat_nms  # the same keypoints, a third of kornia's time on CPU (``strict_maxima``)
         return model.eval()
 
     def _detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -420,7 +470,8 @@ class XFeatLighterGlue(_LightGlueBackend):
 
         from detector.registration import DenseMap
 
-        feats = F.normalize(raw.float(), dim=1)
+        feats = F.normalize(raw.float().contiguous(), dim=1)  # one memory layout, so one rounding: the store's
+        # maps (from ``extract_dense``) and ``dense``'s are equal to the bit whatever layout the network ran in
         return DenseMap(np.ascontiguousarray(feats[0].cpu().numpy(), np.float32), size)
 
     def extract_dense(self, image: np.ndarray) -> tuple[Features, DenseFeatures]:
