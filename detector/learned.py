@@ -128,9 +128,10 @@ def strict_maxima(heatmap: np.ndarray, kernel: int, threshold: float) -> tuple[n
 
     This is kornia's ``nms2d`` (strict local maxima, the border ``kernel // 2`` wide never a maximum), which
     XFeat's detection calls on every frame: on CPU kornia compares 24 shifted copies of the 640×480 map
-    (~25 ms per frame here). One OpenCV dilation gives the window maxima, the few thousand pixels that reach
-    theirs are the candidates, and only at them are the neighbours compared for strictness (ties): the same
-    positions to the bit (``tests/test_learned.py``) in about a third of the time."""
+    (13–25 ms per image here). One OpenCV dilation gives the window maxima, the few thousand pixels that
+    reach theirs are the candidates, and only at them are the neighbours compared for strictness (ties): the
+    same positions to the bit (``tests/test_learned.py``) in less than half the time
+    (``benchmarks/bench_exact.py``)."""
     import cv2
 
     r = kernel // 2
@@ -440,7 +441,7 @@ class XFeatLighterGlue(_LightGlueBackend):
             import torch
 
             model.net = model.net.to(memory_format=torch.channels_last)
-        model._nms = _xfeat_nms  # the same keypoints, a third of kornia's time on CPU (``strict_maxima``)
+        model._nms = _xfeat_nms  # the same keypoints in less than half kornia's time on CPU (``strict_maxima``)
         return model.eval()
 
     def _detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

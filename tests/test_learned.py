@@ -262,7 +262,7 @@ def test_xfeat_mutual_nearest_neighbour_matcher_is_an_option(pair):
 
 
 def test_xfeat_keypoints_are_kornias_strict_maxima_to_the_bit():
-    """XFeat's non-maximum suppression (issue 10: a third of kornia's CPU time) keeps exactly the pixels that
+    """XFeat's non-maximum suppression (issue 10: less than half kornia's CPU time) keeps exactly the pixels that
     kornia's ``nms2d`` keeps — strict 5 × 5 maxima above the threshold, none at the border — on a real photo's
     heatmap and on maps with plateaus (ties are no maximum), in kornia's row-major order."""
     from kornia.feature import XFeat
