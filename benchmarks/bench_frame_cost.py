@@ -23,8 +23,9 @@ about 1.7× one SIFT extraction on the host that set it. Prints a markdown table
 how many of the confirmation's second comparisons stopped after matching (``detector.compare.NeedsRegions``).
 ``--onnx`` adds the fast path with XFeat's network in ONNX Runtime (``runtime = "onnxruntime"``, the
 ``[onnx]`` extra; the store and the other two paths then run torch), its reports compared with the torch
-fast path's. ``--contiguous`` adds the fast path as it was before XFeat's weights went channels_last and its
-non-maximum suppression to OpenCV (``detector.learned.strict_maxima``), so both are measured in one process.
+fast path's. ``--contiguous`` adds the fast path as it was before XFeat's backbone went channels_last with
+its BatchNorms folded and its non-maximum suppression to OpenCV (``detector.learned.strict_maxima``), so the
+three are measured in one process.
 """
 
 from __future__ import annotations
@@ -52,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the comparison method: the one the store calibrated for the camera on the clean run (as "
                          "the service's default [detector] method = \"store\"), or always the preset's")
     ap.add_argument("--contiguous", action="store_true",
-                    help="also the fast path as it was before channels_last and the OpenCV non-maximum suppression: "
-                         "XFeat's weights contiguous, kornia's nms2d (reports compared with the fast path's)")
+                    help="also the fast path as it was before channels_last, the folded BatchNorms and the OpenCV "
+                         "non-maximum suppression (reports compared with the fast path's)")
     ap.add_argument("--onnx", action="store_true",
                     help="also the fast path with XFeat's network in ONNX Runtime (backend runtime = \"onnxruntime\", "
                          "the [onnx] extra); its reports are compared with the torch fast path's")
@@ -96,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.contiguous:
         from kornia.feature import XFeat
 
-        before = get_backend(args.backend, {**st.pipeline.backend.conf, "threads": 1, "channels_last": False})
+        before = get_backend(args.backend, {**st.pipeline.backend.conf, "threads": 1, "channels_last": False,
+                                            "fold_batchnorm": False})
         before._extractor._nms = XFeat._nms
         paths["contiguous"] = Pipeline(conf.detector.preset, backend=before)
     jobs = []
@@ -161,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{asked[False] + asked[True]}\n")
     print("| path | CPU ms / frame, median | mean | ÷ one SIFT extraction (median) |\n|---|---|---|---|")
     labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"),
-              ("contiguous", "fast path, XFeat's weights contiguous and kornia's NMS (before)"),
+              ("contiguous", "fast path, XFeat as loaded (contiguous, BatchNorm apart) and kornia's NMS (before)"),
               ("onnx", "fast path, XFeat in ONNX Runtime"), ("sift", "one OpenCV SIFT extraction"))
     for k, label in labels:
         if k not in cpu:

@@ -5,10 +5,11 @@
 
 The backbone (``kornia.feature.XFeat.net``, the registry weights) is exported once with torch's TorchScript
 ONNX exporter (opset 17, fixed 640×480 input) and run by ONNX Runtime's CPU execution provider with one
-intra-op thread, beside torch eager in fp32 with the weights in channels_last (the backend's default,
-``channels_last = true``) and in the contiguous layout, and under bfloat16 autocast, one thread, on four
-generated 640×480 frames; CPU time of the call (median per round). The largest differences of the dense
-descriptor output against torch fp32 contiguous are printed. The backend's ``runtime = "onnxruntime"``
+intra-op thread, beside torch eager in fp32 — the network as loaded (contiguous weights), in channels_last,
+and as the backend builds it by default (``channels_last = true``, ``fold_batchnorm = true``: channels_last
+with each BatchNorm folded into its convolution) — and under bfloat16 autocast, one thread, on four generated
+640×480 frames; CPU time of the call (median per round). The largest differences of the dense descriptor
+output against the network as loaded are printed. The backend's ``runtime = "onnxruntime"``
 (``detector.ort``) runs the same export inside ``extract``; its cost in the service's own call is
 ``bench_frame_cost.py --onnx``.
 """
@@ -45,8 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     from detector.synth import make_pair
 
     be = get_backend("xfeat-lighterglue", {"threads": 1, "device": "cpu"})
-    net = be._extractor.net.eval()  # channels_last (the default)
-    flat = copy.deepcopy(net).to(memory_format=torch.contiguous_format)
+    net = be._extractor.net.eval()  # the default: channels_last, BatchNorm folded
+    flat = get_backend("xfeat-lighterglue", {"threads": 1, "device": "cpu", "channels_last": False,
+                                             "fold_batchnorm": False})._extractor.net.eval()  # as loaded
+    cl = copy.deepcopy(flat).to(memory_format=torch.channels_last)
     scenes = ("astronaut", "coffee", "chelsea", "procedural")
     tensors = [be._prepare(make_pair("added", scene=s, seed=i, size=(640, 480)).query, rgb=False)[0]
                for i, s in enumerate(scenes)]
@@ -76,21 +79,23 @@ def main(argv: list[str] | None = None) -> int:
             out.append((time.process_time() - c) * 1e3)
         return float(np.median(out))
 
-    rows = [(torch_ms(flat), torch_ms(net), torch_ms(flat, True), ort_ms()) for _ in range(max(1, args.rounds))]
+    rows = [(torch_ms(flat), torch_ms(cl), torch_ms(net), torch_ms(flat, True), ort_ms())
+            for _ in range(max(1, args.rounds))]
     with torch.inference_mode():
         ref = flat(tensors[-1])[0].numpy()
-        diff_cl = float(np.abs(net(tensors[-1])[0].numpy() - ref).max())
+        diff_cl = float(np.abs(cl(tensors[-1])[0].numpy() - ref).max())
+        diff_net = float(np.abs(net(tensors[-1])[0].numpy() - ref).max())
     diff = float(np.abs(sess.run(None, {"x": tensors[-1].numpy()})[0] - ref).max())
     import os
 
     print(f"`python benchmarks/bench_onnx.py --rounds {args.rounds}`: onnxruntime {ort.__version__}, torch "
           f"{torch.__version__}, one thread, load average {os.getloadavg()[0]:.2f}; CPU ms per 640×480 frame\n")
-    print("| round | torch fp32 contiguous | torch fp32 channels_last | torch bf16 autocast | ONNX Runtime fp32 |\n"
-          "|---|---|---|---|---|")
-    for i, (a, b, c, d) in enumerate(rows, 1):
-        print(f"| {i} | {a:.1f} | {b:.1f} | {c:.1f} | {d:.1f} |")
-    print(f"\nlargest difference of the dense descriptors from torch fp32 contiguous: channels_last {diff_cl:.2e}, "
-          f"ONNX Runtime {diff:.2e}")
+    print("| round | torch fp32 as loaded | channels_last | channels_last, BatchNorm folded (default) | torch bf16 "
+          "autocast | ONNX Runtime fp32 |\n|---|---|---|---|---|---|")
+    for i, r in enumerate(rows, 1):
+        print("| " + " | ".join([str(i)] + [f"{v:.1f}" for v in r]) + " |")
+    print(f"\nlargest difference of the dense descriptors from the network as loaded: channels_last {diff_cl:.2e}, "
+          f"the default {diff_net:.2e}, ONNX Runtime {diff:.2e}")
     return 0
 
 

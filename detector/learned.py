@@ -164,6 +164,22 @@ def _xfeat_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) -
     return out
 
 
+def _fold_batchnorm(net: torch.nn.Module) -> None:
+    """Fold the BatchNorm of each of XFeat's conv → BatchNorm → ReLU layers into its convolution, in place.
+
+    In inference the normalisation is a fixed per-channel affine map, so ``conv`` then ``bn`` is one
+    convolution with scaled weights and a bias (``torch.nn.utils.fusion.fuse_conv_bn_eval``): the same outputs
+    up to rounding (~1e-5) without the separate pass over every feature map."""
+    import torch
+    from kornia.feature.xfeat import BasicLayer
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for layer in net.modules():
+        if isinstance(layer, BasicLayer) and isinstance(layer.layer[1], torch.nn.BatchNorm2d):
+            conv, bn, relu = layer.layer
+            layer.layer = torch.nn.Sequential(fuse_conv_bn_eval(conv, bn), relu)
+
+
 class _LightGlueBackend(Backend):
     """A kornia detector/descriptor followed by a LightGlue-family matcher, both built once per instance.
 
@@ -236,8 +252,9 @@ class _LightGlueBackend(Backend):
             need("detection_threshold", is_num(c["detection_threshold"]) and c["detection_threshold"] >= 0, "≥ 0")
         if "nms_radius" in c:
             need("nms_radius", is_int(c["nms_radius"]) and c["nms_radius"] >= 1, "an integer ≥ 1")
-        if "channels_last" in c:
-            need("channels_last", isinstance(c["channels_last"], bool), "true or false")
+        for key in ("channels_last", "fold_batchnorm"):
+            if key in c:
+                need(key, isinstance(c[key], bool), "true or false")
 
     # ---- models --------------------------------------------------------------------------------------------
     @abstractmethod
@@ -378,9 +395,12 @@ class XFeatLighterGlue(_LightGlueBackend):
         # contiguous weights, the same as with channels_last: BENCHMARKS.md, "XFeat in ONNX Runtime" and "XFeat's
         # backbone in channels_last"); "auto": ONNX Runtime where it is installed and fits (detector.ort)
         "runtime": "torch",
-        # the torch network's weights in channels_last, oneDNN's fast convolution layout: the same keypoints,
-        # descriptors equal to ~1e-5, backbone 88–104 → 67–70 ms per 640×480 frame in fp32 (bench_onnx.py)
+        # the torch network's weights in channels_last, oneDNN's fast convolution layout, and each BatchNorm
+        # folded into the convolution before it (inference statistics): the same function up to rounding
+        # (descriptors ~1e-5 apart), the backbone ~30 % cheaper in fp32 (bench_onnx.py; BENCHMARKS.md,
+        # "XFeat's backbone in channels_last with its BatchNorms folded")
         "channels_last": True,
+        "fold_batchnorm": True,
         "threads": 0,  # torch intra-op threads (process-wide); 0 = torch's default
         "depth_confidence": -1,  # LightGlue early stopping; -1 disables (LighterGlue was tuned without)
         "width_confidence": 0.95,  # LightGlue point pruning; -1 disables
@@ -437,10 +457,13 @@ class XFeatLighterGlue(_LightGlueBackend):
         self.runtime = resolve_runtime(self.conf["runtime"], self.device, self.bf16)
         if self.runtime == "onnxruntime":  # kornia's pre- and post-processing stay torch's
             model.net = OrtModule(model.net, "xfeat", ("feats", "keypoints", "heatmap"), int(self.conf["threads"]))
-        elif self.conf["channels_last"]:
+        else:
             import torch
 
-            model.net = model.net.to(memory_format=torch.channels_last)
+            if self.conf["fold_batchnorm"]:
+                _fold_batchnorm(model.net.eval())
+            if self.conf["channels_last"]:
+                model.net = model.net.to(memory_format=torch.channels_last)
         model._nms = _xfeat_nms  # the same keypoints in less than half kornia's time on CPU (``strict_maxima``)
         return model.eval()
 
