@@ -391,9 +391,9 @@ class XFeatLighterGlue(_LightGlueBackend):
         "bf16": False,
         "device": "auto",  # "auto" (CUDA when torch sees a GPU) | "cpu" | "cuda" (detector.runtime)
         # XFeat's network in "torch" or "onnxruntime" (the [onnx] extra, CPU and fp32 only: the same keypoints
-        # with descriptors within 1e-3, so matches and regions may differ a little; less CPU than torch with
-        # contiguous weights, the same as with channels_last: BENCHMARKS.md, "XFeat in ONNX Runtime" and "XFeat's
-        # backbone in channels_last"); "auto": ONNX Runtime where it is installed and fits (detector.ort)
+        # with descriptors within 1e-3, so matches and regions may differ a little; less CPU than torch's network
+        # as loaded, about what torch costs with the two settings below: BENCHMARKS.md, "XFeat in ONNX Runtime"
+        # and "XFeat's backbone in channels_last"); "auto": ONNX Runtime where it is installed and fits (detector.ort)
         "runtime": "torch",
         # the torch network's weights in channels_last, oneDNN's fast convolution layout, and each BatchNorm
         # folded into the convolution before it (inference statistics): the same function up to rounding
