@@ -95,8 +95,11 @@ DEFAULT_CONF: dict[str, Any] = {
     # cell's counterpart hypotheses; the chosen offsets median-filtered over smooth × smooth cells (1, 3 or 5)
     "registration": {"k": 8, "radius": 96.0, "smooth": 5},
     # parallax method: when at least this share of the static matches follows the homography, the scene is
-    # planar for the comparison and the homography method runs instead (1.01 = never)
-    "planar_share": 0.85,
+    # planar for the comparison and the homography method runs instead (1.01 = never). 0.8, not 0.85: on
+    # three sets at once the dev set F1 0.438 → 0.495 (four objects more, one false alarm on a change-free
+    # frame), the simulator 0.555 → 0.572, the TUM parallax pairs unchanged (no record changed):
+    # BENCHMARKS.md, "Which frames are planar"
+    "planar_share": 0.8,
     "regions": dict(REGIONS_CONF),  # parallax method: proposals and their verification (regions.py)
     "photometric": {
         "enabled": True,  # dense comparison with the warped reference (needs a homography)
