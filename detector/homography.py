@@ -18,7 +18,6 @@ One class, ``HomographyMethod``, holds the pipeline's configuration and segmente
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -30,7 +29,7 @@ from fleet.geometry import box_iou
 from fleet.report import Region, RegionKind, Report
 
 if TYPE_CHECKING:
-    from detector.pipeline import Trace
+    from detector.pipeline import RegionsNeeded, Trace
 
 
 def lookup(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -95,7 +94,7 @@ class HomographyMethod:
 
     def compare(self, ref: np.ndarray, query: np.ndarray, rf: Features, qf: Features, ov: Any,
                 all_matches: Matches | None, fields: dict[str, Any], timings: dict[str, float], trace: Trace,
-                eps: float | None, regions_needed: Callable[[Any, np.ndarray], bool] | None = None) -> Report:
+                eps: float | None, regions_needed: RegionsNeeded | None = None) -> Report:
         """Regions of ``query`` against ``ref`` given their overlap ``ov`` (``detector.overlap``);
         ``regions_needed`` as for ``Pipeline.compare``."""
         c = self.conf

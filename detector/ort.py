@@ -1,10 +1,11 @@
 """A network's forward pass in ONNX Runtime instead of torch eager, for CPUs (the optional ``[onnx]`` extra).
 
 Why: on a CPU without bfloat16 units (most robot computers, and hosts of this project's machine kind
-without AMX), XFeat's backbone costs about a third less in ONNX Runtime's CPU execution provider than in
-torch eager in fp32 (``benchmarks/bench_onnx.py``: 83–86 against 55–57 ms a 640×480 frame, one thread), and
-XFeat is one network pass per query frame. LighterGlue stays in torch: its point pruning changes the graph
-with the data.
+without AMX), XFeat's backbone as loaded costs about a third less in ONNX Runtime's CPU execution provider
+than in torch eager in fp32 (``benchmarks/bench_onnx.py``: 83–86 against 55–57 ms a 640×480 frame, one
+thread). Since the backend runs torch's backbone in channels_last with its BatchNorms folded (its defaults,
+``detector.learned``), torch costs about the same here, so this stays an option for CPUs where it measures
+faster. LighterGlue stays in torch: its point pruning changes the graph with the data.
 
 ``OrtModule`` wraps the torch module: its ``forward`` takes and returns torch tensors, so kornia's
 ``detectAndCompute`` and the forward hook that keeps the dense map (``detector.learned``) run unchanged.
