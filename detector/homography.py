@@ -9,7 +9,11 @@ come from segments, DBSCAN clusters of unmatched keypoints and thresholded chang
   into components (``_change_regions``), a symmetric pass for removed objects and a nested-object pass.
   Its rules and the measurements behind them are in BENCHMARKS.md ("The homography method").
 - The ``default`` preset takes this method too for planar scenes (``planar_share``), where one homography
-  explains the static scene and there is no parallax to guard against (``detector.pipeline``).
+  explains the static scene and there is no parallax to guard against (``detector.pipeline``). There a
+  changed component that narrows to a neck between compact parts is split into them first
+  (``split_at_necks``, ``photometric.neck``): objects standing side by side merge into one component once
+  the change map's window and the closing bridge the gap between them, and one box over both pairs with
+  neither. (The ``homography`` preset splits so too: one method, wherever it runs.)
 
 One class, ``HomographyMethod``, holds the pipeline's configuration and segmenter; ``compare`` is called by
 ``Pipeline`` once the overlap is known.
@@ -25,6 +29,7 @@ import numpy as np
 
 from detector.evidence import change_map, colour_corrected
 from detector.features import Features, Matches
+from detector.regions import split_at_necks
 from fleet.geometry import box_iou
 from fleet.report import Region, RegionKind, Report
 
@@ -336,7 +341,8 @@ class HomographyMethod:
         clusters of its points when larger than ``max_region_frac`` of the overlap, is ``missing`` when its
         reference side stands out from its surroundings (colour histograms) and the query side does not,
         and may hold a second, nested object (``_nested``). Full-height slivers (``max_sliver``) are
-        dropped. What was measured for each rule is in BENCHMARKS.md ("The homography method")."""
+        dropped. A component joined by necks is split into its parts first (``split_at_necks``). What was
+        measured for each rule is in BENCHMARKS.md ("The homography method")."""
         c = self.conf
         p = c["photometric"]
         ch = small["change"]
@@ -361,6 +367,18 @@ class HomographyMethod:
             cv2.drawContours(solid, cs, -1, 1, -1)
             region = filled[y:y + h, x:x + w]
             region[(solid > 0) & (region == 0)] = i
+        if p["neck"] > 0:  # touching objects: one component per part (``split_at_necks``)
+            relabel = np.zeros_like(filled)
+            n_new = 1
+            for i in range(1, n):
+                x, y, w, h = stats[i, :4]
+                sub = filled[y:y + h, x:x + w] == i
+                if not sub.any():
+                    continue
+                for part in split_at_necks(sub, float(p["neck"]), solid=float(p["neck_solid"])):
+                    relabel[y:y + h, x:x + w][part] = n_new
+                    n_new += 1
+            filled, n = relabel, n_new
         scale_pts = np.array([sx, sy], np.float32)
 
         def count(pts: np.ndarray) -> np.ndarray:

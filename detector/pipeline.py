@@ -124,6 +124,12 @@ DEFAULT_CONF: dict[str, Any] = {
         "nested_outside": 0.3,  # share of a nested removed blob outside the new object's pixels
         "nested_same": False,  # also split the component's own side (False: only the other side)
         "nested_iou": 0.8,  # a nested blob whose box overlaps a reported one more than this is the same
+        # touching objects (two cups side by side): a changed component is split where it narrows to a neck
+        # under this share of its parts' inscribed radius, when every part is compact (solidity ≥ neck_solid);
+        # 0 = off. With regions.neck (the parallax method's): dev F1 0.495 → 0.538, simulator 0.572 → 0.573,
+        # TUM pairs unchanged (BENCHMARKS.md, "Objects side by side")
+        "neck": 0.6,
+        "neck_solid": 0.85,
     },
 }
 
@@ -220,6 +226,8 @@ def _check_conf(c: dict[str, Any]) -> None:
     for k, v in c["regions"].items():
         if not num(v) or v < 0 or not np.isfinite(v):
             raise ConfigError(f"pipeline: regions.{k} must be a finite number ≥ 0, got {v!r}")
+    if c["regions"]["neck_solid"] > 1:
+        raise ConfigError(f"pipeline: regions.neck_solid must be in [0, 1], got {c['regions']['neck_solid']!r}")
     need(c["model"] in ("homography", "fundamental"), "model", "'homography' or 'fundamental'")
     need(c["delta"] is None or (num(c["delta"]) and 0 <= c["delta"] < 1), "delta", "None or a number in [0, 1)")
     need(isinstance(c["margin"], int) and not isinstance(c["margin"], bool), "margin", "an integer")
@@ -237,12 +245,12 @@ def _check_conf(c: dict[str, Any]) -> None:
         raise ConfigError(f"pipeline: photometric.scale must be in (0, 1], got {p['scale']!r}")
     if not (isinstance(p["window"], int) and p["window"] >= 3 and p["window"] % 2 == 1):
         raise ConfigError(f"pipeline: photometric.window must be an odd integer ≥ 3, got {p['window']!r}")
-    for k in ("threshold", "verify"):
+    for k in ("threshold", "verify", "neck_solid"):
         if not (num(p[k]) and 0 <= p[k] <= 1):
             raise ConfigError(f"pipeline: photometric.{k} must be in [0, 1], got {p[k]!r}")
     for k in ("noise", "min_area", "min_points", "search", "chroma", "min_brightness", "verify_search", "close",
               "nested_ratio", "nested_min_frac", "nested_iou", "nested_min_points",
-              "max_sliver", "nested_ring"):
+              "max_sliver", "nested_ring", "neck"):
         if not (num(p[k]) and p[k] >= 0):
             raise ConfigError(f"pipeline: photometric.{k} must be a number ≥ 0, got {p[k]!r}")
     for k in ("nested", "nested_same"):

@@ -7,6 +7,8 @@ the background between them joins into frame-sized components, and cutting them 
 1. **Proposals** (``propose``): the watershed basins of the smoothed change map above ``low``, grown
    from its h-maxima (peaks at least ``prominence`` above their surroundings). Each basin is one peak's
    region, so neighbouring objects part at the saddle between them (generous: most fail verification).
+   Objects side by side whose change saturates join into one plateau and so one basin; a basin that
+   narrows to a neck between compact parts is split into them (``split_at_necks``, ``neck``).
    Proposing the connected components as well (holes filled, for large flat objects) was tried and
    dropped: no gain on the dev set, false alarms on its change-free frames, and boxes spilling over the
    depth edges next to an object (``tests/test_parallax.py``).
@@ -106,6 +108,12 @@ DEFAULT_CONF: dict[str, Any] = {
     # 1: measure every cue on every proposal (benchmarks/proposal_cues.py); 0: a proposal that fails the
     # keypoint rule, the context or the parallax test is not measured further (the verdict is the same, at less cost)
     "measure_all": 0,
+    # a basin that narrows to a neck under this share of its parts' inscribed radius is split into them
+    # when every part is compact (solidity ≥ neck_solid): objects side by side whose change joins into one
+    # plateau (``split_at_necks``); 0 = off. With photometric.neck (the homography method's): dev F1 0.495 →
+    # 0.538, simulator 0.572 → 0.573, TUM pairs unchanged (BENCHMARKS.md, "Objects side by side")
+    "neck": 0.6,
+    "neck_solid": 0.85,
 }
 
 
@@ -144,10 +152,9 @@ def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: flo
     labels = watershed(-f, markers, mask=f > c["low"])
     min_area = c["min_area"] * scale * scale
     out: list[Proposal] = []
-    for i, sl in enumerate(ndi.find_objects(labels), 1):
-        if sl is None:
-            continue
-        sub = labels[sl] == i
+    basins = [(sl, part) for i, sl in enumerate(ndi.find_objects(labels), 1) if sl is not None
+              for part in split_at_necks(labels[sl] == i, float(c["neck"]), solid=float(c["neck_solid"]))]
+    for sl, sub in basins:
         area = int(sub.sum())
         if area < min_area or area > c["max_frac"] * f.size:
             continue
@@ -158,6 +165,55 @@ def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: flo
         mask[sl] = sub
         out.append(Proposal(mask, box, float(change[mask].mean())))
     return out
+
+
+def split_at_necks(mask: np.ndarray, neck: float, min_radius: float = 3.0, solid: float = 0.0,
+                   depth: int = 2) -> list[np.ndarray]:
+    """The parts of a binary ``mask`` joined only by necks. Where the mask narrows to a neck of half-width
+    s between parts whose inscribed radii r exceed s / ``neck``, the level set {distance to the border > s}
+    falls apart into the parts' cores; the lowest level at which two or more cores at least ``min_radius``
+    px deep appear seeds the parts, every pixel of the mask goes to its core's basin (watershed on the
+    distance), and each part is split again (``depth`` levels). Two touching objects (two cups side by side)
+    meet at a neck much narrower than either; one object's faces and a convex blob have none, so they stay
+    one part. The split stands only when every part is compact (solidity, area ÷ convex hull, at least
+    ``solid``): a ragged change (a textured object's fragments, parallax along an edge) stays whole.
+    ``neck`` ≤ 0: the mask itself."""
+    from skimage.segmentation import watershed
+
+    if neck <= 0 or depth < 1:
+        return [mask]
+    m = mask.astype(np.uint8)
+    d = cv2.distanceTransform(cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), cv2.DIST_L2,
+                              5)[1:-1, 1:-1]
+    top = float(d.max())
+    if top < min_radius:
+        return [mask]
+    cores: list[int] = []
+    lab = None
+    for t in np.arange(1.0, neck * top, 1.0):  # candidate neck half-widths, px
+        n, lab = cv2.connectedComponents((d > t).astype(np.uint8), connectivity=8)
+        if n <= 2:
+            continue
+        cores = [int(i) for i in np.unique(lab[d > max(t / neck, min_radius)])]  # deep enough for the neck
+        if len(cores) >= 2:
+            break
+    if len(cores) < 2 or lab is None:
+        return [mask]
+    markers = np.zeros(m.shape, np.int32)
+    for k, i in enumerate(cores, 1):
+        markers[lab == i] = k
+    basins = watershed(-d, markers, mask=m > 0)
+    parts = [basins == k for k in range(1, len(cores) + 1)]
+    if min(_solidity(q) for q in parts) < solid:
+        return [mask]
+    return [r for q in parts for r in split_at_necks(q, neck, min_radius, solid, depth - 1)]
+
+
+def _solidity(mask: np.ndarray) -> float:
+    """Area ÷ convex-hull area: about 1 for a compact blob (a cup, a box), low for a ragged fragment."""
+    pts = cv2.findNonZero(mask.astype(np.uint8))
+    hull = cv2.contourArea(cv2.convexHull(pts)) if pts is not None and len(pts) >= 3 else 0.0
+    return float(mask.sum()) / max(hull, 1.0)
 
 
 def h_maxima(img: np.ndarray, h: int) -> np.ndarray:

@@ -209,7 +209,8 @@ def test_bad_config_values():
     with pytest.raises(ConfigError, match="unknown setting 'marginn'"):
         Pipeline(conf={"marginn": 2}, backend="sift")
     for conf, key in (({"overlap": "hull"}, "overlap"), ({"delta": 1.5}, "delta"), ({"min_pts": 0}, "min_pts"),
-                      ({"photometric": {"window": 4}}, "window"), ({"eps": -3}, "eps")):
+                      ({"photometric": {"window": 4}}, "window"), ({"eps": -3}, "eps"),
+                      ({"photometric": {"neck": -1}}, "neck"), ({"photometric": {"neck_solid": 1.5}}, "neck_solid")):
         with pytest.raises(ConfigError, match=key):
             Pipeline(conf=conf, backend="sift")
     with pytest.raises(ConfigError, match="unknown backend"):
@@ -258,3 +259,36 @@ def test_region_segmenter_inside_roi():
     assert all(not i.mask[:30].any() and not i.mask[:, 200:].any() for i in inst)
     with pytest.raises(ConfigError, match="method"):
         RegionSegmenter({"method": "kmeans"})
+
+
+def _two_discs(seed: int, gap: int, r: int = 44) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, int, int]]]:
+    """A change-free planar pair whose query gets two new round objects side by side, ``gap`` px apart."""
+    from detector.synth import photo
+
+    p = make_pair("none", scene="astronaut", seed=seed, size=(640, 480))
+    query = p.query.copy()
+    boxes = []
+    for name, cx in (("coffee", 250), ("rocket", 250 + 2 * r + gap)):
+        src = cv2.resize(photo(name), (2 * r, 2 * r), interpolation=cv2.INTER_AREA)
+        disc = np.zeros((2 * r, 2 * r), np.uint8)
+        cv2.circle(disc, (r, r), r - 1, 1, -1)
+        y0, x0 = 240 - r, cx - r
+        roi = query[y0:y0 + 2 * r, x0:x0 + 2 * r]
+        roi[disc > 0] = src[disc > 0]
+        boxes.append((x0, y0, x0 + 2 * r, y0 + 2 * r))
+    return p.ref, query, boxes
+
+
+@pytest.mark.parametrize("seed,gap", [(1, 4), (2, 10)])
+def test_two_objects_side_by_side_are_two_regions(sift_pipe, seed, gap):
+    """Two new objects a few px apart merge into one changed component (the change map's window and the
+    closing bridge the gap); split at the neck between them, each gets its own box. Without the split
+    (``neck`` 0) one box covers both and pairs with neither at IoU ≥ 0.5."""
+    ref, query, boxes = _two_discs(seed, gap)
+    r = sift_pipe.compare(ref, query)
+    assert r.status == "ok", r.reason
+    for b in boxes:
+        assert max((box_iou(x.bbox, b) for x in r.regions if x.kind == "added"), default=0.0) >= 0.5, r.regions
+    merged = Pipeline("default", conf={"photometric": {"neck": 0.0}}, backend=sift_pipe.backend).compare(ref, query)
+    assert max((box_iou(x.bbox, b) for x in merged.regions for b in boxes), default=0.0) < 0.5, merged.regions
+

@@ -17,6 +17,7 @@ from detector.regions import (
     h_maxima,
     parallax_ratio,
     propose,
+    split_at_necks,
     suppress,
     verify,
 )
@@ -114,6 +115,47 @@ def test_two_objects_joined_by_background_change_are_two_proposals():
     assert len(props) == 2
     centres = sorted((p.box[0] + p.box[2]) / 2 for p in props)
     assert abs(centres[0] - 100) < 15 and abs(centres[1] - 160) < 15
+
+
+def test_split_at_necks_separates_compact_parts_only():
+    def disc(m: np.ndarray, c: tuple[int, int], r: int) -> np.ndarray:
+        cv2.circle(m, c, r, 1, -1)
+        return m
+
+    pair = disc(disc(np.zeros((80, 140), np.uint8), (40, 40), 24), (96, 40), 24)
+    pair[37:44, 60:80] = 1  # a bridge 7 px wide between two discs of radius 24
+    parts = split_at_necks(pair > 0, 0.6, solid=0.85)
+    assert len(parts) == 2 and sorted(int(q[40, 40]) + 2 * int(q[40, 96]) for q in parts) == [1, 2]
+    assert sum(int(q.sum()) for q in parts) == int(pair.sum())  # every pixel in exactly one part
+    assert len(split_at_necks(pair > 0, 0.0)) == 1  # off
+    assert len(split_at_necks(pair > 0, 0.1)) == 1  # the neck (half-width ~3.5) is wider than 0.1 × 24
+    one = disc(np.zeros((80, 140), np.uint8), (60, 40), 30)
+    box = np.zeros((80, 140), np.uint8)
+    box[10:70, 10:130] = 1
+    ell = np.zeros((80, 140), np.uint8)
+    ell[5:75, 5:30] = 1
+    ell[50:75, 5:130] = 1
+    for m in (one, box, ell):
+        assert len(split_at_necks(m > 0, 0.6, solid=0.85)) == 1
+    ragged = disc(np.zeros((80, 140), np.uint8), (40, 40), 24)
+    ragged[37:44, 60:80] = 1
+    ragged[32:49, 72:121] = 1  # the other part a plus sign, not a compact object: no split
+    ragged[16:65, 88:105] = 1
+    assert len(split_at_necks(ragged > 0, 0.6)) == 2 and len(split_at_necks(ragged > 0, 0.6, solid=0.85)) == 1
+
+
+def test_objects_side_by_side_whose_change_saturates_are_two_proposals():
+    """Two objects touching: their change is one plateau at 1 (one h-maximum, one basin); split at the neck
+    between them, each is its own proposal. ``neck`` 0 gives the one basin over both."""
+    shape = (240, 320)
+    change = np.zeros(shape, np.float32)
+    cv2.circle(change, (100, 120), 24, 1.0, -1)
+    cv2.circle(change, (144, 120), 24, 1.0, -1)  # overlapping by 4 px: a neck ~19 px wide
+    props = propose(change, np.ones(shape, bool), dict(DEFAULT_CONF), 0.5)
+    assert sorted(round((p.box[0] + p.box[2]) / 2) for p in props) == [pytest.approx(100, abs=6),
+                                                                          pytest.approx(144, abs=6)]
+    merged = propose(change, np.ones(shape, bool), {**DEFAULT_CONF, "neck": 0.0}, 0.5)
+    assert len(merged) == 1 and merged[0].box[2] - merged[0].box[0] > 90
 
 
 def test_a_change_whose_surroundings_the_reference_does_not_see_is_not_reported():
@@ -287,6 +329,7 @@ def test_two_way_ncc_finds_moved_content_and_not_foreign_content():
                                       ({"regions": {"max_parallax": -1}}, "max_parallax"),
                                       ({"regions": {"max_ring_change": "x"}}, "max_ring_change"),
                                       ({"regions": {"nope": 1}}, "nope"),
+                                      ({"regions": {"neck_solid": 2}}, "neck_solid"),
                                       ({"method": "magic"}, "method")])
 def test_bad_settings_are_refused_by_name(conf, key):
     with pytest.raises(ConfigError, match=key):
