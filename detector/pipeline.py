@@ -228,6 +228,8 @@ def _check_conf(c: dict[str, Any]) -> None:
             raise ConfigError(f"pipeline: regions.{k} must be a finite number ≥ 0, got {v!r}")
     if c["regions"]["neck_solid"] > 1:
         raise ConfigError(f"pipeline: regions.neck_solid must be in [0, 1], got {c['regions']['neck_solid']!r}")
+    if c["regions"]["trim"] >= 1:  # a disk of the whole inscribed radius opens any mask to nothing
+        raise ConfigError(f"pipeline: regions.trim must be in [0, 1), got {c['regions']['trim']!r}")
     need(c["model"] in ("homography", "fundamental"), "model", "'homography' or 'fundamental'")
     need(c["delta"] is None or (num(c["delta"]) and 0 <= c["delta"] < 1), "delta", "None or a number in [0, 1)")
     need(isinstance(c["margin"], int) and not isinstance(c["margin"], bool), "margin", "an integer")
@@ -576,7 +578,7 @@ class Pipeline:
                           regions_needed: RegionsNeeded | None = None) -> Report:
         """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
         from detector.evidence import keypoint_status, photometric, warp_reference
-        from detector.regions import propose, suppress, verify
+        from detector.regions import body, propose, suppress, verify
         from detector.registration import register
 
         c = self.conf
@@ -618,11 +620,12 @@ class Pipeline:
                        (sq, sq - r_kp[reg.static.ref]), (change, valid))
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
-        regions = [Region(kind=k.kind, source="change", bbox=scaled_box(k.mask, scale, scale, query.shape),
-                          score=float(np.clip(k.change, 0, 1)), polygon=mask_polygon(k.mask, scale),
-                          n_matched=k.n_matched, n_unmatched=k.n_unmatched) for k in kept]
-        trace.selected = [cv2.resize(k.mask.astype(np.uint8), (qw, qh), interpolation=cv2.INTER_NEAREST) > 0
-                          for k in kept]
+        bodies = [body(k.mask, float(rc["trim"])) for k in kept]  # the box fits the object, not edge spill
+        regions = [Region(kind=k.kind, source="change", bbox=scaled_box(m, scale, scale, query.shape),
+                          score=float(np.clip(k.change, 0, 1)), polygon=mask_polygon(m, scale),
+                          n_matched=k.n_matched, n_unmatched=k.n_unmatched) for k, m in zip(kept, bodies, strict=True)]
+        trace.selected = [cv2.resize(m.astype(np.uint8), (qw, qh), interpolation=cv2.INTER_NEAREST) > 0
+                          for m in bodies]
         timings["regions"] = (time.perf_counter() - t) * 1e3
         log.debug("%d proposals, %d kept; rejected: %s", len(props), len(kept),
                   "; ".join(f"{pp.box} {pp.why}" for pp in props if pp.why)[:2000])

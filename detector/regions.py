@@ -66,7 +66,8 @@ the background between them joins into frame-sized components, and cutting them 
    (``detector.calibrate.check_method``), which is what two of the simulator's three sites get. Calibrating these
    thresholds per camera from the clean run's own change-free pairs, as Δ is, remains open.
 3. **One region per object** (``suppress``): a proposal overlapping a more changed one by more than
-   ``nms_overlap`` of the smaller box goes.
+   ``nms_overlap`` of the smaller box goes. A kept region's box and outline are those of its ``body``
+   (thin spill along a missed depth edge cut off, ``trim``); the cues above were measured on the whole.
 """
 
 from __future__ import annotations
@@ -114,6 +115,11 @@ DEFAULT_CONF: dict[str, Any] = {
     # 0.538, simulator 0.572 → 0.573, TUM pairs unchanged (BENCHMARKS.md, "Objects side by side")
     "neck": 0.6,
     "neck_solid": 0.85,
+    # a kept region's box and outline are its body's: its mask opened by a disk of this share of its inscribed
+    # radius, largest part (``body``), so that a thin spill of change along a misregistered edge beside the
+    # object does not stretch the box; 0 = the whole mask. Dev F1 0.538 → 0.558, simulator and TUM pairs
+    # unchanged (BENCHMARKS.md, "A region's body")
+    "trim": 0.3,
 }
 
 
@@ -207,6 +213,23 @@ def split_at_necks(mask: np.ndarray, neck: float, min_radius: float = 3.0, solid
     if min(_solidity(q) for q in parts) < solid:
         return [mask]
     return [r for q in parts for r in split_at_necks(q, neck, min_radius, solid, depth - 1)]
+
+
+def body(mask: np.ndarray, trim: float) -> np.ndarray:
+    """``mask`` without its thin appendages: opened by a disk of ``trim`` × its inscribed radius (at least
+    1 px), the largest part kept; the mask itself when ``trim`` ≤ 0 or nothing would be left. Why: a
+    proposal grows over every pixel above ``low`` that its peak floods, including a strip of change a few px
+    wide along a depth edge the registration missed next to the object; the object's own area is wide."""
+    if trim <= 0 or not mask.any():
+        return mask
+    m = mask.astype(np.uint8)
+    d = cv2.distanceTransform(cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), cv2.DIST_L2, 5)
+    r = max(1, int(round(trim * float(d.max()))))
+    opened = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
+    if n <= 1:
+        return mask
+    return lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
 
 
 def _solidity(mask: np.ndarray) -> float:

@@ -13,6 +13,7 @@ from detector.regions import (
     DEFAULT_CONF,
     Proposal,
     best_ncc,
+    body,
     context_share,
     h_maxima,
     parallax_ratio,
@@ -156,6 +157,20 @@ def test_objects_side_by_side_whose_change_saturates_are_two_proposals():
                                                                           pytest.approx(144, abs=6)]
     merged = propose(change, np.ones(shape, bool), {**DEFAULT_CONF, "neck": 0.0}, 0.5)
     assert len(merged) == 1 and merged[0].box[2] - merged[0].box[0] > 90
+
+
+def test_a_regions_body_leaves_out_thin_spill_along_an_edge():
+    """A proposal that floods an object and a 3-px strip of change running off along an edge: its body (the
+    box it is reported with) is the object's; a compact region keeps its own box."""
+    obj = np.zeros((120, 200), np.uint8)
+    cv2.circle(obj, (60, 60), 20, 1, -1)
+    spill = obj.copy()
+    spill[58:61, 60:190] = 1  # the strip, 3 px wide, 110 px long
+    ys, xs = np.nonzero(body(spill > 0, 0.3))
+    assert np.allclose((xs.min(), xs.max(), ys.min(), ys.max()), (40, 80, 40, 80), atol=2)  # not to x = 189
+    kept = body(obj > 0, 0.3)  # opening a disc by a smaller disc keeps it, up to a few outline pixels
+    assert kept.sum() >= 0.99 * obj.sum() and not (kept & ~(obj > 0)).any()
+    assert np.array_equal(body(spill > 0, 0.0), spill > 0)
 
 
 def test_a_change_whose_surroundings_the_reference_does_not_see_is_not_reported():
@@ -330,6 +345,8 @@ def test_two_way_ncc_finds_moved_content_and_not_foreign_content():
                                       ({"regions": {"max_ring_change": "x"}}, "max_ring_change"),
                                       ({"regions": {"nope": 1}}, "nope"),
                                       ({"regions": {"neck_solid": 2}}, "neck_solid"),
+                                      ({"regions": {"trim": 1}}, "trim"),
+                                      ({"regions": {"trim": -0.1}}, "trim"),
                                       ({"method": "magic"}, "method")])
 def test_bad_settings_are_refused_by_name(conf, key):
     with pytest.raises(ConfigError, match=key):
