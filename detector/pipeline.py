@@ -228,7 +228,7 @@ def _check_conf(c: dict[str, Any]) -> None:
             raise ConfigError(f"pipeline: regions.{k} must be a finite number ≥ 0, got {v!r}")
     if c["regions"]["neck_solid"] > 1:
         raise ConfigError(f"pipeline: regions.neck_solid must be in [0, 1], got {c['regions']['neck_solid']!r}")
-    if c["regions"]["trim"] >= 1:  # a disk of the whole inscribed radius opens any mask to nothing
+    if c["regions"]["trim"] >= 1:  # a disk of the whole inscribed radius leaves at most the inscribed circle
         raise ConfigError(f"pipeline: regions.trim must be in [0, 1), got {c['regions']['trim']!r}")
     need(c["model"] in ("homography", "fundamental"), "model", "'homography' or 'fundamental'")
     need(c["delta"] is None or (num(c["delta"]) and 0 <= c["delta"] < 1), "delta", "None or a number in [0, 1)")
