@@ -189,8 +189,7 @@ def split_at_necks(mask: np.ndarray, neck: float, min_radius: float = 3.0, solid
     if neck <= 0 or depth < 1:
         return [mask]
     m = mask.astype(np.uint8)
-    d = cv2.distanceTransform(cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), cv2.DIST_L2,
-                              5)[1:-1, 1:-1]
+    d = _depth(m)
     top = float(d.max())
     if top < min_radius:
         return [mask]
@@ -223,13 +222,19 @@ def body(mask: np.ndarray, trim: float) -> np.ndarray:
     if trim <= 0 or not mask.any():
         return mask
     m = mask.astype(np.uint8)
-    d = cv2.distanceTransform(cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), cv2.DIST_L2, 5)
-    r = max(1, int(round(trim * float(d.max()))))
+    r = max(1, int(round(trim * float(_depth(m).max()))))
     opened = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
     if n <= 1:
         return mask
     return lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def _depth(m: np.ndarray) -> np.ndarray:
+    """Each pixel's distance to the nearest pixel outside the uint8 mask ``m``, beyond the image counting as
+    outside (a part cut by the frame is as deep as what is seen of it)."""
+    return cv2.distanceTransform(cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), cv2.DIST_L2,
+                                 5)[1:-1, 1:-1]
 
 
 def _solidity(mask: np.ndarray) -> float:
