@@ -230,6 +230,8 @@ def _check_conf(c: dict[str, Any]) -> None:
         raise ConfigError(f"pipeline: regions.neck_solid must be in [0, 1], got {c['regions']['neck_solid']!r}")
     if c["regions"]["trim"] >= 1:  # a disk of the whole inscribed radius leaves at most the inscribed circle
         raise ConfigError(f"pipeline: regions.trim must be in [0, 1), got {c['regions']['trim']!r}")
+    if c["regions"]["grow"] not in (0, 1):
+        raise ConfigError(f"pipeline: regions.grow must be 0 (off) or 1 (on), got {c['regions']['grow']!r}")
     need(c["model"] in ("homography", "fundamental"), "model", "'homography' or 'fundamental'")
     need(c["delta"] is None or (num(c["delta"]) and 0 <= c["delta"] < 1), "delta", "None or a number in [0, 1)")
     need(isinstance(c["margin"], int) and not isinstance(c["margin"], bool), "margin", "an integer")
@@ -578,7 +580,7 @@ class Pipeline:
                           regions_needed: RegionsNeeded | None = None) -> Report:
         """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
         from detector.evidence import keypoint_status, photometric, warp_reference
-        from detector.regions import body, propose, suppress, verify
+        from detector.regions import body, grow, propose, suppress, verify
         from detector.registration import register
 
         c = self.conf
@@ -616,8 +618,11 @@ class Pipeline:
         grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
         sq = q_kp[reg.static.query]  # the static matches' parallax: query position − H(reference position)
-        props = verify(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, reg.cell_evidence, cell_scale,
-                       (sq, sq - r_kp[reg.static.ref]), (change, valid))
+        args = (rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, reg.cell_evidence, cell_scale,
+                (sq, sq - r_kp[reg.static.ref]), (change, valid))
+        props = verify(props, *args)
+        if rc["grow"]:  # a verified basin over its object's other fragments (the print of a box, a can)
+            props += verify(grow(props, rc), *args)
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
         bodies = [body(k.mask, float(rc["trim"])) for k in kept]  # the box fits the object, not edge spill

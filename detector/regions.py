@@ -65,8 +65,18 @@ the background between them joins into frame-sized components, and cutting them 
    clean run the homography method passes quietly is compared by that method instead
    (``detector.calibrate.check_method``), which is what two of the simulator's three sites get. Calibrating these
    thresholds per camera from the clean run's own change-free pairs, as Δ is, remains open.
-3. **One region per object** (``suppress``): a proposal overlapping a more changed one by more than
-   ``nms_overlap`` of the smaller box goes. A kept region's box and outline are those of its ``body``
+3. **One region per object.** A textured object (a printed box, a can) changes unevenly: its print gives
+   the change map several peaks, so the watershed cuts it into several basins, and often only one of
+   them passes every cue — its box covers a part of the object and pairs with none (a can on a sofa arm
+   came out as six basins). So a verified basin **grows** (``grow``) over the touching basins on which
+   the keypoint rule holds too (unmatched keypoints, not matched ones: the object goes on there), and the
+   grown region is verified with every cue again; when it passes, it replaces the basin. Only a basin that
+   passed on its own grows, and only when it is the one verified basin among those touching ones: two
+   objects that each passed stay two, objects joined by a neck stay apart (``split_at_necks``), and
+   fragments none of which passed make nothing (joining every touching basin was tried: it merged two
+   objects side by side on the dev set and added large false regions on the TUM change-free pairs,
+   BENCHMARKS.md). Then (``suppress``) a proposal overlapping a more changed one (a grown one first) by
+   more than ``nms_overlap`` of the smaller box goes. A kept region's box and outline are those of its ``body``
    (thin spill along a missed depth edge cut off, ``trim``); the cues above were measured on the whole.
 """
 
@@ -120,6 +130,10 @@ DEFAULT_CONF: dict[str, Any] = {
     # object does not stretch the box; 0 = the whole mask. Dev F1 0.538 → 0.558, simulator and TUM pairs
     # unchanged (BENCHMARKS.md, "A region's body")
     "trim": 0.3,
+    # 1: a verified basin grows over the touching basins that pass the keypoint rule, when it is the only
+    # verified one among them (``grow``); 0 = off. Dev F1 0.558 → 0.577, frame accuracy 76.7 → 80.0 %,
+    # simulator and TUM pairs' counts unchanged (BENCHMARKS.md, "One object's fragments")
+    "grow": 1,
 }
 
 
@@ -141,6 +155,7 @@ class Proposal:
     ring_changed: float = 1.0  # share of the ring's valid pixels whose change is above ``low`` (measured
     # where the keypoints alone leave the surroundings unseen, or with ``measure_all``)
     why: str = ""  # the first test it failed ("" = kept)
+    members: int = 1  # basins it joins: 1, or more for a verified basin grown over its object (``grow``)
 
 
 def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: float) -> list[Proposal]:
@@ -351,8 +366,7 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         p.kind = "added"
         p.n_unmatched, p.n_matched = (uq, mq) if uq >= ur else (ur, mr)
         fails, soft = [], []
-        if (p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]
-                or p.n_unmatched < c["ratio"] * p.n_matched):
+        if not keypoint_rule(p, c):
             fails.append(f"keypoints: {p.n_unmatched} unmatched, {p.n_matched} matched")
         p.context = context_share(r_kp, r_matched, full)
         measure = c["measure_all"] or p.context < c["min_context"]  # the ring decides only then
@@ -393,10 +407,50 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
     return props
 
 
+def keypoint_rule(p: Proposal, c: dict[str, Any]) -> bool:
+    """The paper's rule at region level (``min_unmatched``, ``margin``, ``ratio``) on ``p``'s counts."""
+    return not (p.n_unmatched < c["min_unmatched"] or p.n_unmatched - p.n_matched < c["margin"]
+                or p.n_unmatched < c["ratio"] * p.n_matched)
+
+
+def grow(props: list[Proposal], c: dict[str, Any]) -> list[Proposal]:
+    """Verified proposals grown over the touching basins that are the same object's other fragments
+    (the module docstring, step 3), to be verified in turn; the proposals measured by ``verify``.
+
+    The basins that pass the keypoint rule are joined where they touch (8-connected); a set holding exactly
+    one verified basin becomes one new proposal, unless the set narrows to a neck between compact parts
+    (``split_at_necks``: objects side by side). A set with two or more verified basins is left alone (two
+    objects that each passed on their own stay two), and one with none makes nothing (no region is added that
+    no basin earned by itself)."""
+    cand = [p for p in props if keypoint_rule(p, c)]
+    if len(cand) < 2:
+        return []
+    n, lab = cv2.connectedComponents(np.logical_or.reduce([p.mask for p in cand]).astype(np.uint8),
+                                     connectivity=8)
+    sets: dict[int, list[Proposal]] = {}
+    for p in cand:  # basins are disjoint; touching ones share a connected component of their union
+        ys, xs = np.nonzero(p.mask)
+        sets.setdefault(int(lab[ys[0], xs[0]]), []).append(p)
+    out = []
+    for ps in sets.values():
+        if len(ps) < 2 or sum(not p.why for p in ps) != 1:
+            continue
+        mask = np.logical_or.reduce([p.mask for p in ps])
+        if len(split_at_necks(mask, float(c["neck"]), solid=float(c["neck_solid"]))) > 1:
+            continue
+        ys, xs = np.nonzero(mask)
+        box = (int(xs.min()), int(ys.min()), int(xs.max() + 1), int(ys.max() + 1))
+        area = np.array([p.mask.sum() for p in ps], float)
+        change = float(np.dot(area, [p.change for p in ps]) / area.sum())  # = the mean change over ``mask``
+        out.append(Proposal(mask, box, change, members=len(ps)))
+    return out
+
+
 def suppress(props: list[Proposal], overlap: float) -> list[Proposal]:
-    """Kept proposals, most changed first; one that overlaps a kept one by > ``overlap`` of the smaller box goes."""
+    """Kept proposals, grown ones (``grow``) first, then the most changed; one that overlaps a kept one by >
+    ``overlap`` of the smaller box goes (a grown region replaces the basin it grew from)."""
     keep: list[Proposal] = []
-    for p in sorted((p for p in props if not p.why), key=lambda p: -p.change):
+    for p in sorted((p for p in props if not p.why), key=lambda p: (p.members == 1, -p.change)):
         if keep:
             boxes = [k.box for k in keep]
             smaller = np.minimum(box_area([p.box])[0], box_area(boxes))

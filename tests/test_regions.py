@@ -15,6 +15,7 @@ from detector.regions import (
     best_ncc,
     body,
     context_share,
+    grow,
     h_maxima,
     parallax_ratio,
     propose,
@@ -274,6 +275,43 @@ def test_a_strip_that_parallax_could_reveal_is_not_reported_and_an_object_beside
     assert one(strip, offsets, dict(DEFAULT_CONF, max_parallax=0)).why == ""  # 0: the test is off
 
 
+def test_a_verified_basin_grows_over_its_objects_other_fragments():
+    """A printed box changes unevenly: its change map has four peaks, so four basins, only one of them
+    verified. It grows over the touching ones on which the keypoint rule holds (not over one where it fails,
+    nor over a basin elsewhere), and the grown region replaces it; two verified basins stay two, fragments
+    none of which passed make nothing, and basins joined only by a neck do not grow into one."""
+    shape = (120, 200)
+    c = dict(DEFAULT_CONF)
+
+    def basin(mask: np.ndarray, why: str = "", unmatched: int = 20, matched: int = 0,
+              change: float = 0.8) -> Proposal:
+        ys, xs = np.nonzero(mask)
+        return Proposal(mask, (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1), change,
+                        n_unmatched=unmatched, n_matched=matched, why=why)
+
+    def rect(x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        m = np.zeros(shape, bool)
+        m[y0:y1, x0:x1] = True
+        return m
+
+    quads = [basin(rect(40, 30, 60, 50)), basin(rect(60, 30, 80, 50), "mean change 0.60", change=0.6),
+             basin(rect(40, 50, 60, 70), "found nearby in the other image"),
+             basin(rect(60, 50, 80, 70), "descriptor evidence 0.40")]
+    beside = basin(rect(80, 30, 100, 50), "keypoints: 3 unmatched, 5 matched", unmatched=3, matched=5)
+    far = basin(rect(150, 90, 170, 110), "mean change 0.60")
+    grown = grow(quads + [beside, far], c)
+    assert len(grown) == 1 and grown[0].box == (40, 30, 80, 70) and grown[0].members == 4
+    assert grown[0].change == pytest.approx((3 * 0.8 + 0.6) / 4)  # the mean change over the grown mask
+    assert [(k.box, k.members) for k in suppress(quads + grown, 0.3)] == [((40, 30, 80, 70), 4)]
+    assert grow([basin(rect(40, 30, 60, 50)), basin(rect(60, 30, 80, 50))], c) == []  # two objects
+    assert grow([basin(rect(40, 30, 60, 50), "a"), basin(rect(60, 30, 80, 50), "b")], c) == []
+    left, right = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
+    cv2.circle(left, (50, 60), 24, 1, -1)
+    cv2.circle(right, (106, 60), 24, 1, -1)
+    bridge = rect(70, 57, 86, 64) & ~(left > 0) & ~(right > 0)  # a 7-px neck between two discs
+    assert grow([basin(left > 0), basin(bridge, "mean change 0.60"), basin(right > 0, "descriptor 0.40")], c) == []
+
+
 def test_the_keypoint_rule_scales_with_the_box():
     """A new object hides what the reference saw behind it: few static matches in its box, whatever its
     size. A big box over parallax the registration missed holds many and passes any fixed margin; the
@@ -347,6 +385,7 @@ def test_two_way_ncc_finds_moved_content_and_not_foreign_content():
                                       ({"regions": {"neck_solid": 2}}, "neck_solid"),
                                       ({"regions": {"trim": 1}}, "trim"),
                                       ({"regions": {"trim": -0.1}}, "trim"),
+                                      ({"regions": {"grow": 2}}, "grow"),
                                       ({"method": "magic"}, "method")])
 def test_bad_settings_are_refused_by_name(conf, key):
     with pytest.raises(ConfigError, match=key):
