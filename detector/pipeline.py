@@ -618,11 +618,12 @@ class Pipeline:
         grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
         sq = q_kp[reg.static.query]  # the static matches' parallax: query position − H(reference position)
-        args = (rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, reg.cell_evidence, cell_scale,
+        args = (scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, reg.cell_evidence, cell_scale,
                 (sq, sq - r_kp[reg.static.ref]), (change, valid))
-        props = verify(props, *args)
-        if rc["grow"]:  # a verified basin over its object's other fragments (the print of a box, a can)
-            props += verify(grow(props, rc), *args)
+        props = verify(props, rc, *args)
+        if rc["grow"]:  # a verified basin over its object's other fragments (the print of a box, a can);
+            # the hard tests again, the soft ones are the seed's (votes 0: regions.py, step 3)
+            props += verify(grow(props, rc), {**rc, "votes": 0}, *args)
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
         bodies = [body(k.mask, float(rc["trim"])) for k in kept]  # the box fits the object, not edge spill

@@ -70,7 +70,12 @@ the background between them joins into frame-sized components, and cutting them 
    them passes every cue — its box covers a part of the object and pairs with none (a can on a sofa arm
    came out as six basins). So a verified basin **grows** (``grow``) over the touching basins on which
    the keypoint rule holds too (unmatched keypoints, not matched ones: the object goes on there), and the
-   grown region is verified with every cue again; when it passes, it replaces the basin. Only a basin that
+   grown region must pass the hard tests again — the keypoint rule over all of it, its surroundings seen
+   by the reference, the parallax test: what says that the larger box is still an object and not background
+   revealed beside it; when it passes, it replaces the basin. The soft cues are the seed's: measured over
+   the box, the mean change and the NCC are diluted as the box takes in the object's less-changed parts
+   and the background at its outline (the can's grown box found itself in the reference at NCC 0.67,
+   mostly white sofa), and the descriptor peak cannot fall below the seed's. Only a basin that
    passed on its own grows, and only when it is the one verified basin among those touching ones: two
    objects that each passed stay two, objects joined by a neck stay apart (``split_at_necks``), and
    fragments none of which passed make nothing (joining every touching basin was tried: it merged two
@@ -131,8 +136,8 @@ DEFAULT_CONF: dict[str, Any] = {
     # unchanged (BENCHMARKS.md, "A region's body")
     "trim": 0.3,
     # 1: a verified basin grows over the touching basins that pass the keypoint rule, when it is the only
-    # verified one among them (``grow``); 0 = off. Dev F1 0.558 → 0.577, frame accuracy 76.7 → 80.0 %,
-    # simulator and TUM pairs' counts unchanged (BENCHMARKS.md, "One object's fragments")
+    # verified one among them (``grow``); 0 = off. Dev F1 0.558 → 0.596, frame accuracy 76.7 → 83.3 %,
+    # simulator and TUM pairs unchanged (BENCHMARKS.md, "One object's fragments")
     "grow": 1,
 }
 
@@ -421,7 +426,7 @@ def grow(props: list[Proposal], c: dict[str, Any]) -> list[Proposal]:
     one verified basin becomes one new proposal, unless the set narrows to a neck between compact parts
     (``split_at_necks``: objects side by side). A set with two or more verified basins is left alone (two
     objects that each passed on their own stay two), and one with none makes nothing (no region is added that
-    no basin earned by itself)."""
+    no basin earned by itself). Verify the new proposals with ``votes`` 0: the hard tests only."""
     cand = [p for p in props if keypoint_rule(p, c)]
     if len(cand) < 2:
         return []

@@ -303,6 +303,18 @@ def test_a_verified_basin_grows_over_its_objects_other_fragments():
     assert len(grown) == 1 and grown[0].box == (40, 30, 80, 70) and grown[0].members == 4
     assert grown[0].change == pytest.approx((3 * 0.8 + 0.6) / 4)  # the mean change over the grown mask
     assert [(k.box, k.members) for k in suppress(quads + grown, 0.3)] == [((40, 30, 80, 70), 4)]
+    # verified as the pipeline does it, on the hard tests only (votes 0): its mean change, diluted below
+    # min_change by a less-changed fragment, does not refuse it; all cues would
+    rng = np.random.default_rng(2)
+    q, r = rng.uniform(0, 255, shape).astype(np.float32), np.full(shape, 100, np.float32)
+    q_kp = np.c_[rng.uniform(82, 158, 40), rng.uniform(62, 138, 40)].astype(np.float32)  # full px, in its box
+    r_kp = np.c_[rng.uniform(0, 400, 600), rng.uniform(0, 240, 600)].astype(np.float32)
+    r_kp = r_kp[~((r_kp[:, 0] > 80) & (r_kp[:, 0] < 160) & (r_kp[:, 1] > 60) & (r_kp[:, 1] < 140))]
+    g = grown[0]
+    g.change = 0.65
+    keys = (0.5, q, r, q_kp, np.zeros(40, bool), r_kp, np.ones(len(r_kp), bool), None, (1, 1))
+    assert verify([g], {**c, "votes": 0}, *keys)[0].why == ""
+    assert verify([g], c, *keys)[0].why == "mean change 0.65"
     assert grow([basin(rect(40, 30, 60, 50)), basin(rect(60, 30, 80, 50))], c) == []  # two objects
     assert grow([basin(rect(40, 30, 60, 50), "a"), basin(rect(60, 30, 80, 50), "b")], c) == []
     left, right = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
