@@ -15,7 +15,7 @@ Three methods (``conf["method"]``, chosen by the presets):
      there matched, or the change map quiet around the box), a size beyond what the parallax around it
      could reveal from behind a nearer surface, the mean change, a two-way "is it anywhere nearby in the
      other image" NCC test (which also decides added vs missing) and the descriptor evidence; one region
-     per object.
+     per object (a verified basin grown over its object's other fragments, touching objects split apart).
   Δ still decides what "matched" means for fitting the geometry; the region rule counts static matches
   of any confidence (a strict Δ would otherwise turn true matches into unmatched evidence).
 - ``homography`` (preset ``homography``): the first default, kept to measure against — one homography,
