@@ -580,7 +580,7 @@ class Pipeline:
                           regions_needed: RegionsNeeded | None = None) -> Report:
         """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
         from detector.evidence import keypoint_status, photometric, warp_reference
-        from detector.regions import body, grow, propose, suppress, verify
+        from detector.regions import body, propose, suppress, verify_and_grow
         from detector.registration import register
 
         c = self.conf
@@ -618,12 +618,9 @@ class Pipeline:
         grey = [cv2.cvtColor(x, cv2.COLOR_BGR2GRAY).astype(np.float32) for x in (q_small, warped)]
         cell_scale = (reg.cell_valid.shape[1] / qw, reg.cell_valid.shape[0] / qh)
         sq = q_kp[reg.static.query]  # the static matches' parallax: query position − H(reference position)
-        args = (scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, reg.cell_evidence, cell_scale,
-                (sq, sq - r_kp[reg.static.ref]), (change, valid))
-        props = verify(props, rc, *args)
-        if rc["grow"]:  # a verified basin over its object's other fragments (the print of a box, a can);
-            # the hard tests again, the soft ones are the seed's (votes 0: regions.py, step 3)
-            props += verify(grow(props, rc), {**rc, "votes": 0}, *args)
+        # verified, then a verified basin grown over its object's other fragments (regions.py, step 3)
+        props = verify_and_grow(props, rc, scale, grey[0], grey[1], q_kp, q_m, r_kp, r_m, reg.cell_evidence,
+                                cell_scale, (sq, sq - r_kp[reg.static.ref]), (change, valid))
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
         bodies = [body(k.mask, float(rc["trim"])) for k in kept]  # the box fits the object, not edge spill

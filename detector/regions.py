@@ -68,14 +68,14 @@ the background between them joins into frame-sized components, and cutting them 
 3. **One region per object.** A textured object (a printed box, a can) changes unevenly: its print gives
    the change map several peaks, so the watershed cuts it into several basins, and often only one of
    them passes every cue — its box covers a part of the object and pairs with none (a can on a sofa arm
-   came out as six basins). So a verified basin **grows** (``grow``) over the touching basins on which
+   came out as several basins). So a verified basin **grows** (``grow``) over the touching basins on which
    the keypoint rule holds too (unmatched keypoints, not matched ones: the object goes on there), and the
    grown region must pass the hard tests again — the keypoint rule over all of it, its surroundings seen
    by the reference, the parallax test: what says that the larger box is still an object and not background
    revealed beside it; when it passes, it replaces the basin. The soft cues are the seed's: measured over
    the box, the mean change and the NCC are diluted as the box takes in the object's less-changed parts
-   and the background at its outline (the can's grown box found itself in the reference at NCC 0.67,
-   mostly white sofa), and the descriptor peak cannot fall below the seed's. Only a basin that
+   and the background at its outline (the can's grown box, mostly white sofa, found itself in the
+   reference), and the descriptor peak cannot fall below the seed's. Only a basin that
    passed on its own grows, and only when it is the one verified basin among those touching ones: two
    objects that each passed stay two, objects joined by a neck stay apart (``split_at_necks``), and
    fragments none of which passed make nothing (joining every touching basin was tried: it merged two
@@ -426,11 +426,11 @@ def grow(props: list[Proposal], c: dict[str, Any]) -> list[Proposal]:
     one verified basin becomes one new proposal, unless the set narrows to a neck between compact parts
     (``split_at_necks``: objects side by side). A set with two or more verified basins is left alone (two
     objects that each passed on their own stay two), and one with none makes nothing (no region is added that
-    no basin earned by itself). Verify the new proposals with ``votes`` 0: the hard tests only."""
+    no basin earned by itself). ``verify_and_grow`` verifies them on the hard tests only."""
     cand = [p for p in props if keypoint_rule(p, c)]
     if len(cand) < 2:
         return []
-    n, lab = cv2.connectedComponents(np.logical_or.reduce([p.mask for p in cand]).astype(np.uint8),
+    _, lab = cv2.connectedComponents(np.logical_or.reduce([p.mask for p in cand]).astype(np.uint8),
                                      connectivity=8)
     sets: dict[int, list[Proposal]] = {}
     for p in cand:  # basins are disjoint; touching ones share a connected component of their union
@@ -449,6 +449,15 @@ def grow(props: list[Proposal], c: dict[str, Any]) -> list[Proposal]:
         change = float(np.dot(area, [p.change for p in ps]) / area.sum())  # = the mean change over ``mask``
         out.append(Proposal(mask, box, change, members=len(ps)))
     return out
+
+
+def verify_and_grow(props: list[Proposal], c: dict[str, Any], *args: Any) -> list[Proposal]:
+    """``verify`` every proposal (``args`` as for ``verify`` after ``c``), then, with ``grow`` on, add the
+    grown proposals verified on the hard tests only (``votes`` 0: their soft cues are their seed's)."""
+    props = verify(props, c, *args)
+    if c["grow"]:
+        props += verify(grow(props, c), {**c, "votes": 0}, *args)
+    return props
 
 
 def suppress(props: list[Proposal], overlap: float) -> list[Proposal]:

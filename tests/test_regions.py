@@ -22,6 +22,7 @@ from detector.regions import (
     split_at_necks,
     suppress,
     verify,
+    verify_and_grow,
 )
 from detector.registration import DenseMap, register, static_matches
 from fleet.conf import ConfigError
@@ -322,6 +323,36 @@ def test_a_verified_basin_grows_over_its_objects_other_fragments():
     cv2.circle(right, (106, 60), 24, 1, -1)
     bridge = rect(70, 57, 86, 64) & ~(left > 0) & ~(right > 0)  # a 7-px neck between two discs
     assert grow([basin(left > 0), basin(bridge, "mean change 0.60"), basin(right > 0, "descriptor 0.40")], c) == []
+
+
+def test_a_printed_objects_fragments_are_verified_into_one_region_as_the_pipeline_does_it():
+    """Four touching basins of one new object, all with unmatched keypoints and no counterpart in the
+    reference; one changed strongly, three less (mean change below ``min_change``). ``verify_and_grow`` (the
+    pipeline's call) verifies the one and grows it over the three; the grown region (mean change 0.65) passes
+    on the hard tests and replaces it. With ``grow`` 0 only the strongly changed piece is reported."""
+    shape = (120, 200)
+    rng = np.random.default_rng(4)
+    q, r = rng.uniform(0, 255, shape).astype(np.float32), np.full(shape, 100, np.float32)
+
+    def pieces() -> list[Proposal]:
+        out = []
+        for (x0, y0), change in zip(((40, 30), (60, 30), (40, 50), (60, 50)), (0.8, 0.6, 0.6, 0.6), strict=True):
+            m = np.zeros(shape, bool)
+            m[y0:y0 + 20, x0:x0 + 20] = True
+            out.append(Proposal(m, (x0, y0, x0 + 20, y0 + 20), change))
+        return out
+
+    # 15 unmatched query keypoints in each piece (full px = working px / 0.5); the reference's around it matched
+    q_kp = np.concatenate([np.c_[rng.uniform(2 * x0 + 2, 2 * x0 + 38, 15), rng.uniform(2 * y0 + 2, 2 * y0 + 38, 15)]
+                           for x0, y0 in ((40, 30), (60, 30), (40, 50), (60, 50))]).astype(np.float32)
+    r_kp = np.c_[rng.uniform(0, 400, 600), rng.uniform(0, 240, 600)].astype(np.float32)
+    r_kp = r_kp[~((r_kp[:, 0] > 80) & (r_kp[:, 0] < 160) & (r_kp[:, 1] > 60) & (r_kp[:, 1] < 140))]
+    args = (0.5, q, r, q_kp, np.zeros(len(q_kp), bool), r_kp, np.ones(len(r_kp), bool), None, (1, 1))
+    c = dict(DEFAULT_CONF)
+    kept = suppress(verify_and_grow(pieces(), c, *args), 0.3)
+    assert [(k.box, k.members, round(k.change, 2)) for k in kept] == [((40, 30, 80, 70), 4, 0.65)]
+    kept = suppress(verify_and_grow(pieces(), {**c, "grow": 0}, *args), 0.3)
+    assert [(k.box, k.members) for k in kept] == [((40, 30, 60, 50), 1)]
 
 
 def test_the_keypoint_rule_scales_with_the_box():
