@@ -75,8 +75,10 @@ the background between them joins into frame-sized components, and cutting them 
    revealed beside it; when it passes, it replaces the basin. The soft cues are the seed's: measured over
    the box, the mean change and the NCC are diluted as the box takes in the object's less-changed parts
    and the background at its outline (the can's grown box, mostly white sofa, found itself in the
-   reference), and the descriptor peak cannot fall below the seed's. Only a basin that
-   passed on its own grows, and only when it is the one verified basin among those touching ones: two
+   reference), and the descriptor peak cannot fall below the seed's. So is the kind, which the two-way NCC
+   decides: over the grown box the content both images share (a bowl's rim around a new pear) tips it.
+   Only a basin that passed on its own grows, and only when it is the one verified basin among those
+   touching ones: two
    objects that each passed stay two, objects joined by a neck stay apart (``split_at_necks``), and
    fragments none of which passed make nothing (joining every touching basin was tried: it merged two
    objects side by side on the dev set and added large false regions on the TUM change-free pairs,
@@ -367,8 +369,12 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         uq, mq = int((iq & ~q_matched).sum()), int((iq & q_matched).sum())
         ur, mr = int((ir & ~r_matched).sum()), int((ir & r_matched).sum())
         # the keypoint rule counts the side with more unmatched points (an added object hides reference
-        # points too, a removed one reveals query points); the kind is decided by the two-way NCC below
-        p.kind = "added"
+        # points too, a removed one reveals query points); the kind is decided by the two-way NCC below,
+        # except on a grown region (``grow``), which keeps its seed's: over the larger box the NCC is diluted
+        # by the object's less-changed parts and the background at its outline, both seen in both images
+        decide_kind = p.members == 1
+        if decide_kind:
+            p.kind = "added"
         p.n_unmatched, p.n_matched = (uq, mq) if uq >= ur else (ur, mr)
         fails, soft = [], []
         if not keypoint_rule(p, c):
@@ -392,7 +398,7 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
             soft.append(f"mean change {p.change:.2f}")
         a, b = best_ncc(q_grey, r_grey, p.box, search), best_ncc(r_grey, q_grey, p.box, search)
         p.ncc = min(a, b)
-        if a > b:  # the query's content is found in the reference, not the other way: something was removed
+        if a > b and decide_kind:  # the query's content is found in the reference, not the other way: removed
             p.kind = "missing"
         if p.ncc > c["max_ncc"]:
             soft.append(f"found nearby in the other image (NCC {p.ncc:.2f})")
@@ -426,7 +432,8 @@ def grow(props: list[Proposal], c: dict[str, Any]) -> list[Proposal]:
     one verified basin becomes one new proposal, unless the set narrows to a neck between compact parts
     (``split_at_necks``: objects side by side). A set with two or more verified basins is left alone (two
     objects that each passed on their own stay two), and one with none makes nothing (no region is added that
-    no basin earned by itself). ``verify_and_grow`` verifies them on the hard tests only."""
+    no basin earned by itself). A grown proposal is of its seed's kind (``verify`` keeps it); ``verify_and_grow``
+    verifies them on the hard tests only."""
     cand = [p for p in props if keypoint_rule(p, c)]
     if len(cand) < 2:
         return []
@@ -447,7 +454,8 @@ def grow(props: list[Proposal], c: dict[str, Any]) -> list[Proposal]:
         box = (int(xs.min()), int(ys.min()), int(xs.max() + 1), int(ys.max() + 1))
         area = np.array([p.mask.sum() for p in ps], float)
         change = float(np.dot(area, [p.change for p in ps]) / area.sum())  # = the mean change over ``mask``
-        out.append(Proposal(mask, box, change, members=len(ps)))
+        seed = next(p for p in ps if not p.why)
+        out.append(Proposal(mask, box, change, kind=seed.kind, members=len(ps)))
     return out
 
 

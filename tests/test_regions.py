@@ -316,6 +316,15 @@ def test_a_verified_basin_grows_over_its_objects_other_fragments():
     keys = (0.5, q, r, q_kp, np.zeros(40, bool), r_kp, np.ones(len(r_kp), bool), None, (1, 1))
     assert verify([g], {**c, "votes": 0}, *keys)[0].why == ""
     assert verify([g], c, *keys)[0].why == "mean change 0.65"
+    # the kind is the seed's: here the two-way NCC over the grown box says "added" (the query textured, the
+    # reference flat), but a grown region keeps what its seed was found to be; a basin of its own does not
+    assert g.kind == "added"
+    removed = quads[0]
+    removed.kind = "missing"
+    g = grow(quads + [beside, far], c)[0]
+    assert g.kind == "missing" and verify([g], {**c, "votes": 0}, *keys)[0].kind == "missing"
+    alone = Proposal(g.mask, g.box, 0.8, kind="missing")
+    assert verify([alone], c, *keys)[0].kind == "added"
     assert grow([basin(rect(40, 30, 60, 50)), basin(rect(60, 30, 80, 50))], c) == []  # two objects
     assert grow([basin(rect(40, 30, 60, 50), "a"), basin(rect(60, 30, 80, 50), "b")], c) == []
     left, right = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
