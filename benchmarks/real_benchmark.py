@@ -9,7 +9,9 @@ of consecutive frames of a static scene (the TUM office frames) into a pairs-mod
 frame i + k for k = 1 … ``--tum-k`` — with empty ground truth, so every region there is a false one. Every
 preset runs on every dataset in the same process and run, so timings compare as ratios. Writes
 ``OUT/results.md`` (the table for BENCHMARKS.md) and ``OUT/results.json``; each eval's report.md and
-worst-frame panels are under ``OUT/<dataset>-<preset>/``.
+worst-frame panels are under ``OUT/<dataset>-<preset>/``. "found: added / missing" counts the kinds of the
+regions paired with a box (``found_kinds``): on the ObChange dev set, whose reference visit shows none of the
+boxed objects, every found object should say ``added``.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import json
 import shlex
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -54,25 +57,34 @@ def tum_pairs(frames: Path, out: Path, k_max: int) -> Path:
     return out
 
 
+def found_kinds(scores: list[Any]) -> Counter[str]:
+    """The kinds (added / missing) of the regions paired with a ground-truth box. A dataset whose boxes carry
+    no kind still says something here when its reference visit holds none of the boxed objects (every one
+    of them is new, so ``missing`` is the wrong kind): the ObChange dev set is such a set."""
+    return Counter(s.pred_kinds[p] for s in scores if len(s.pred_kinds) == s.n_pred for p, _, _ in s.pairs)
+
+
 def row(name: str, preset: str, r: dict[str, Any], wall: float) -> dict[str, Any]:
     m = r["metrics"]
     t = r["timings_ms"].get("compare_total", {})
+    kinds = found_kinds(r["_scores"])
     return {"dataset": name, "preset": preset, "backend": r["backend"], "delta": r["delta"],
             "frames": r["frames_scored"], "P": m["object"]["precision"], "R": m["object"]["recall"],
             "F1": m["object"]["f1"], "frame_acc": m["frame_accuracy"],
             "fa_free": m["false_alarms_per_change_free_frame"], "per_frame": m["predictions_per_frame"],
-            "cannot": m["cannot_compare_frames"], "ms": t.get("mean"), "wall_s": wall}
+            "cannot": m["cannot_compare_frames"], "ms": t.get("mean"), "wall_s": wall,
+            "found_added": kinds["added"], "found_missing": kinds["missing"]}
 
 
 def table(rows: list[dict[str, Any]], command: str) -> str:
     lines = [f"`{command}`", "",
              "| dataset | preset | Δ | frames | P | R | F1 | frame acc. | false alarms / change-free frame | "
-             "regions / frame | cannot compare | compare ms / frame |", "|---" * 12 + "|"]
+             "regions / frame | found: added / missing | cannot compare | compare ms / frame |", "|---" * 13 + "|"]
     for x in rows:
         ms = "–" if x["ms"] is None else f"{x['ms']:.0f}"
         lines.append(f"| {x['dataset']} | {x['preset']} | {x['delta']:.2f} | {x['frames']} | {fmt(x['P'])} | "
                      f"{fmt(x['R'])} | {fmt(x['F1'])} | {fmt(x['frame_acc'], True)} | {fmt(x['fa_free'])} | "
-                     f"{x['per_frame']:.2f} | {x['cannot']} | {ms} |")
+                     f"{x['per_frame']:.2f} | {x['found_added']} / {x['found_missing']} | {x['cannot']} | {ms} |")
     return "\n".join(lines) + "\n"
 
 
