@@ -21,6 +21,16 @@ precision (BENCHMARKS.md). When the second comparison cannot be made at all, the
 frames cost one comparison; and it stops after matching when no region is one it could refute (in its
 view and its content held: ``NeedsRegions``), the usual case for a real change, because its own regions
 could then change nothing.
+
+**Changes the first reference could not see.** A comparison sets aside, as ``Report.unseen``, the changes
+for which every test held but one: its reference's keypoints around them found no counterpart, so it
+cannot tell a change there from a place it never saw (``detector.regions``, the context test). The next
+reference by pose may have seen those surroundings; when its comparison reports a region that shows an
+unseen change (the same overlap rule as confirming), that region is reported too — verified there by every
+test. So a frame with unseen changes is compared with the next reference as well, in full where that one's
+view reaches them; the published report carries no unseen changes (those that no second view told stay
+untold). On the real dev set this found one object more, a cup on the floor whose first reference's
+keypoints there matched none (BENCHMARKS.md, "A second view for what the first did not see").
 """
 
 from __future__ import annotations
@@ -112,18 +122,43 @@ def seen_by(regions: Sequence[Region], overlap: Sequence[tuple[int, int]] | None
 
 class NeedsRegions:
     """For a second comparison: given its overlap polygon and the query's matched flags, can its regions
-    still change ``confirmed``'s verdict on ``regions``? Only for a region it sees and whose content it holds:
-    every other region stands whatever it proposes. When none is left, the comparison may stop before its
-    regions (registration, change evidence, proposals: most of its cost) with the same outcome. A plain
-    object, not a closure, so that it travels to a worker process (``detector.pool``)."""
+    still change the verdict? For a region it sees and whose content it holds (``confirmed``), and for an
+    ``unseen`` change it sees (``shown_again``): every other region stands, and an unseen change it does not
+    see stays unseen, whatever it proposes. When none is left, the comparison may stop before its regions
+    (registration, change evidence, proposals: most of its cost) with the same outcome. A plain object, not a
+    closure, so that it travels to a worker process (``detector.pool``)."""
 
-    def __init__(self, regions: Sequence[Region], query_kp: np.ndarray | None) -> None:
-        self.regions, self.query_kp = list(regions), query_kp
+    def __init__(self, regions: Sequence[Region], query_kp: np.ndarray | None,
+                 unseen: Sequence[Region] = ()) -> None:
+        self.regions, self.query_kp, self.unseen = list(regions), query_kp, list(unseen)
 
     def __call__(self, overlap: Sequence[tuple[int, int]] | None, matched: np.ndarray | None) -> bool:
         held = (np.ones(len(self.regions), bool) if matched is None or self.query_kp is None
                 else content_present(self.regions, self.query_kp, matched))
-        return bool((seen_by(self.regions, overlap) & held).any())
+        return bool((seen_by(self.regions, overlap) & held).any() or seen_by(self.unseen, overlap).any())
+
+
+def _shows(a: Sequence[Region], b: Sequence[Region], iou: float) -> np.ndarray:
+    """[len(a) × len(b)]: does a region of ``b`` show the same thing as one of ``a``? Box IoU ≥ ``iou``, or an
+    overlap that covers half of the smaller box."""
+    if not a or not b:
+        return np.zeros((len(a), len(b)), bool)
+    ab, bb = [r.bbox for r in a], [s.bbox for s in b]
+    inter = box_intersection(ab, bb)
+    smaller = np.minimum(box_area(ab)[:, None], box_area(bb)[None, :])
+    return (inter > 0) & ((box_iou(ab, bb) >= iou) | (inter >= 0.5 * smaller))
+
+
+def shown_again(unseen: Sequence[Region], others: Sequence[Region], kept: Sequence[Region],
+                iou: float) -> list[Region]:
+    """The other comparison's regions that show an ``unseen`` change of the first (``Report.unseen``: every
+    test held there but the reference's view of its surroundings) and none of the ``kept`` regions: where the
+    first reference could not tell, the second saw the surroundings and verified the change itself, so it is
+    reported (with the second comparison's box and kind)."""
+    if not unseen or not others:
+        return []
+    again = _shows(list(others), list(unseen), iou).any(axis=1) & ~_shows(list(others), list(kept), iou).any(axis=1)
+    return [r for r, a in zip(others, again, strict=True) if a]
 
 
 def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
@@ -137,28 +172,29 @@ def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
         return []
     seen = seen_by(regions, other_overlap)
     held = np.ones(len(regions), bool) if present is None else np.asarray(present, bool)
-    hit = np.zeros(len(regions), bool)
-    if others:
-        a = [r.bbox for r in regions]
-        b = [s.bbox for s in others]
-        inter = box_intersection(a, b)
-        smaller = np.minimum(box_area(a)[:, None], box_area(b)[None, :])
-        hit = ((inter > 0) & ((box_iou(a, b) >= iou) | (inter >= 0.5 * smaller))).any(axis=1)
+    hit = _shows(list(regions), list(others), iou).any(axis=1)
     return [r for r, h, v, p in zip(regions, hit, seen, held, strict=True) if h or not v or not p]
 
 
 Second = tuple[Report, "np.ndarray | None"]  # a comparison against another reference + its query_matched flags
 
 
+def wants_confirmation(report: Report) -> bool:
+    """Whether another reference can change ``report``: it has regions to confirm, or ``unseen`` changes."""
+    return report.status == "ok" and bool(report.regions or report.unseen)
+
+
 def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[NeedsRegions], Second | None]]], iou: float,
             query_kp: np.ndarray | None = None) -> tuple[Report, str]:
     """Multi-reference confirmation: the first of the ``seconds`` (name, comparison against another
     reference, with the query keypoints it found statically matched or None) that compares ``ok`` keeps
-    the regions it ``confirmed``; returns the report and that reference's name ("" when none could be
-    compared: one reference is all there is, the regions stand). A comparison may return None (its
-    reference could not be read). ``query_kp``: the query's keypoints (query pixels). Each comparison is
-    called with ``NeedsRegions`` of the report's regions (``Pipeline.compare``'s ``regions_needed``)."""
-    need = NeedsRegions(report.regions, query_kp)
+    the regions it ``confirmed`` and adds those of its own that show one of the report's ``unseen``
+    changes (``shown_again``); returns the report, without ``unseen``, and that reference's name ("" when
+    none could be compared: one reference is all there is, the regions stand and the unseen changes stay
+    untold). A comparison may return None (its reference could not be read). ``query_kp``: the query's
+    keypoints (query pixels). Each comparison is called with ``NeedsRegions`` of the report's regions and
+    unseen changes (``Pipeline.compare``'s ``regions_needed``)."""
+    need = NeedsRegions(report.regions, query_kp, report.unseen)
     for name, run in seconds:
         out = run(need)
         if out is None:
@@ -168,8 +204,9 @@ def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[NeedsRegions]
             present = (None if matched is None or query_kp is None
                        else content_present(report.regions, query_kp, matched))
             kept = confirmed(report.regions, second.regions, iou, second.overlap, present)
-            return msgspec.structs.replace(report, regions=kept), name
-    return report, ""
+            kept += shown_again(report.unseen, second.regions, kept, iou)
+            return msgspec.structs.replace(report, regions=kept, unseen=[]), name
+    return msgspec.structs.replace(report, unseen=[]), ""
 
 
 def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, reply: messages.ReferenceReply,
@@ -202,9 +239,11 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
     report, _ = compare(reply.candidates[0])
     t_compare = (time.perf_counter() - t0) * 1e3
     confirmed_by = ""
-    if confirm_iou is not None and report.status == "ok" and report.regions and len(reply.candidates) >= 2:
+    if confirm_iou is not None and wants_confirmation(report) and len(reply.candidates) >= 2:
         report, confirmed_by = confirm(report, ((o.keyframe_id, lambda need, o=o: compare(o, need))
                                                 for o in reply.candidates[1:]), confirm_iou, qf.keypoints)
+    elif report.unseen:  # untold: a published report carries anomalies only
+        report = msgspec.structs.replace(report, unseen=[])
     return report, confirmed_by, t_compare, (time.perf_counter() - t0) * 1e3 - t_compare
 
 

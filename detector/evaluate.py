@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from detector.compare import wants_confirmation
 from detector.metrics import DEFINITIONS, FrameScore, score_frame, summarize
 from fleet.conf import ConfigError, merge_conf
 from fleet.dataset import Dataset, DatasetError, GroundTruth, Problem, Run, load_dataset
@@ -51,7 +52,8 @@ default_conf: dict[str, Any] = {
     "cache_size": 64,  # reference frames whose image and features stay in memory
     "progress": True,  # tqdm bar on stderr
     # multi-reference confirmation, as the detector service does it (detector.compare): a frame with regions
-    # is compared with the next of the top_k references by pose too, and only regions it confirms stay
+    # (or unseen changes) is compared with the next of the top_k references by pose too; the regions it
+    # confirms or does not refute stay, and the unseen changes it shows are added
     "confirm": True,
     "confirm_iou": 0.1,  # detector service's confirm_iou
     "top_k": 3,  # references asked for per frame (the store's default top_k)
@@ -405,7 +407,7 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
             t = time.perf_counter()
             q_feats = timed_extract(query)
             report = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=delta, **mkw)
-            if conf["confirm"] and report.status == "ok" and report.regions and job.others:
+            if conf["confirm"] and wants_confirmation(report) and job.others:
                 report, rec["confirmed_by"] = _confirm(pipeline, report, job, query, q_feats, delta, cached,
                                                        float(conf["confirm_iou"]), mkw)
             timings["compare_total"].append((time.perf_counter() - t) * 1e3)

@@ -16,6 +16,8 @@ Three methods (``conf["method"]``, chosen by the presets):
      could reveal from behind a nearer surface, the mean change, a two-way "is it anywhere nearby in the
      other image" NCC test (which also decides added vs missing) and the descriptor evidence; one region
      per object (a verified basin grown over its object's other fragments, touching objects split apart).
+     A change that failed only because the reference did not see its surroundings goes to the report's
+     ``unseen``, for the next reference to tell (``detector.compare.confirm``).
   Δ still decides what "matched" means for fitting the geometry; the region rule counts static matches
   of any confidence (a strict Δ would otherwise turn true matches into unmatched evidence).
 - ``homography`` (preset ``homography``): the first default, kept to measure against — one homography,
@@ -580,7 +582,7 @@ class Pipeline:
                           regions_needed: RegionsNeeded | None = None) -> Report:
         """The default recipe: register (H + per-cell parallax), measure change, propose, verify, suppress."""
         from detector.evidence import keypoint_status, photometric, warp_reference
-        from detector.regions import body, propose, suppress, verify_and_grow
+        from detector.regions import body, propose, suppress, unseen, verify_and_grow
         from detector.registration import register
 
         c = self.conf
@@ -623,13 +625,19 @@ class Pipeline:
                                 cell_scale, (sq, sq - r_kp[reg.static.ref]), (change, valid))
         trace.proposals = props
         kept = suppress(props, float(rc["nms_overlap"]))
-        bodies = [body(k.mask, float(rc["trim"])) for k in kept]  # the box fits the object, not edge spill
-        regions = [Region(kind=k.kind, source="change", bbox=scaled_box(m, scale, scale, query.shape),
-                          score=float(np.clip(k.change, 0, 1)), polygon=mask_polygon(m, scale),
-                          n_matched=k.n_matched, n_unmatched=k.n_unmatched) for k, m in zip(kept, bodies, strict=True)]
+        aside = unseen(props, kept, float(rc["nms_overlap"]))  # for another reference to tell (compare.confirm)
+
+        def as_regions(ps: list[Any]) -> tuple[list[Region], list[np.ndarray]]:
+            bodies = [body(k.mask, float(rc["trim"])) for k in ps]  # the box fits the object, not edge spill
+            return [Region(kind=k.kind, source="change", bbox=scaled_box(m, scale, scale, query.shape),
+                           score=float(np.clip(k.change, 0, 1)), polygon=mask_polygon(m, scale),
+                           n_matched=k.n_matched, n_unmatched=k.n_unmatched)
+                    for k, m in zip(ps, bodies, strict=True)], bodies
+
+        regions, bodies = as_regions(kept)
         trace.selected = [cv2.resize(m.astype(np.uint8), (qw, qh), interpolation=cv2.INTER_NEAREST) > 0
                           for m in bodies]
         timings["regions"] = (time.perf_counter() - t) * 1e3
-        log.debug("%d proposals, %d kept; rejected: %s", len(props), len(kept),
+        log.debug("%d proposals, %d kept, %d unseen; rejected: %s", len(props), len(kept), len(aside),
                   "; ".join(f"{pp.box} {pp.why}" for pp in props if pp.why)[:2000])
-        return Report(status="ok", regions=regions, **fields)
+        return Report(status="ok", regions=regions, unseen=as_regions(aside)[0], **fields)

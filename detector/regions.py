@@ -43,7 +43,11 @@ the background between them joins into frame-sized components, and cutting them 
      surroundings hold few repeatable keypoints (a dark floor, a plain table top under another exposure:
      the reference's keypoints there find no counterpart whatever the scene did), the photometric map
      says it densely: the surroundings count as seen when at most ``max_ring_change`` of the ring's
-     pixels in the overlap changed (above ``low``, the level at which change can belong to a region);
+     pixels in the overlap changed (above ``low``, the level at which change can belong to a region).
+     A proposal that fails this test alone — every other cue holds — is not reported from this comparison
+     but kept aside as ``unseen``: this reference cannot tell it from "not seen", and another one can; the
+     multi-reference confirmation reports it when the comparison with the next reference by pose finds a
+     region there (``detector.compare.confirm``);
    - **it is not background that the other view's foreground hid** (disocclusion): when the camera
      moves, content behind a nearer surface is revealed (or covered) over a strip as wide as the difference
      in parallax between the two depths, and that strip is new to one view by every other cue. The spread
@@ -158,11 +162,13 @@ class Proposal:
     descriptor: float | None = None
     context: float = 1.0  # share of the reference's keypoints around the box that are static matches
     parallax: float = 0.0  # spread of parallax around the box ÷ its extent along it (measured when no earlier
-    # test failed, or with ``measure_all``)
+    # test but the context failed, or with ``measure_all``)
     ring_changed: float = 1.0  # share of the ring's valid pixels whose change is above ``low`` (measured
     # where the keypoints alone leave the surroundings unseen, or with ``measure_all``)
     why: str = ""  # the first test it failed ("" = kept)
     members: int = 1  # basins it joins: 1, or more for a verified basin grown over its object (``grow``)
+    # every test held but the context: this reference did not see its surroundings, another one may (``unseen``)
+    unseen: bool = False
 
 
 def propose(change: np.ndarray, valid: np.ndarray, c: dict[str, Any], scale: float) -> list[Proposal]:
@@ -361,7 +367,8 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
 
     ``parallax``: the static matches' query positions and parallax offsets (``parallax_ratio``); None
     leaves the parallax test out. ``change``: the change map and where it is valid (working scale), for
-    the surroundings' dense test (``ring_changed``); None: keypoints only."""
+    the surroundings' dense test (``ring_changed``); None: keypoints only. A basin that fails the context
+    alone is measured on, and is ``unseen`` when every other cue holds."""
     search = max(1, int(round(c["search"] * scale)))
     for p in props:
         full = tuple(v / scale for v in p.box)
@@ -384,14 +391,16 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
         if change is not None and measure:
             p.ring_changed = ring_changed(change[0], change[1], p.box, float(c["low"]), scale)
         seen_densely = 0 < c["max_ring_change"] and p.ring_changed <= c["max_ring_change"]
-        if p.context < c["min_context"] and not seen_densely:
+        not_seen = p.context < c["min_context"] and not seen_densely
+        if not_seen:
             fails.append(f"surroundings not seen by the reference ({p.context:.2f} matched, "
                          f"{p.ring_changed:.0%} changed)")
-        if parallax is not None and (c["measure_all"] or not fails):
+        if parallax is not None and (c["measure_all"] or len(fails) == int(not_seen)):
             p.parallax = parallax_ratio(parallax[0], parallax[1], full)
             if c["max_parallax"] > 0 and p.parallax >= c["max_parallax"]:
                 fails.append(f"may be background revealed by parallax (spread {p.parallax:.2f}× the box)")
-        if fails and not c["measure_all"]:  # rejected whatever the soft cues say
+        # rejected whatever the soft cues say, unless the context alone failed (for ``unseen``, on a basin)
+        if fails and not c["measure_all"] and not (len(fails) == int(not_seen) and p.members == 1):
             p.why = "; ".join(fails)
             continue
         if p.change < c["min_change"]:
@@ -414,6 +423,7 @@ def verify(props: list[Proposal], c: dict[str, Any], scale: float, q_grey: np.nd
                 soft.append(f"descriptor evidence {p.descriptor:.2f}")
         if n_cues - len(soft) < min(int(c["votes"]), n_cues):
             fails += soft
+        p.unseen = not_seen and len(fails) == 1 and p.members == 1
         p.why = "; ".join(fails)
     return props
 
@@ -466,6 +476,22 @@ def verify_and_grow(props: list[Proposal], c: dict[str, Any], *args: Any) -> lis
     if c["grow"]:
         props += verify(grow(props, c), {**c, "votes": 0}, *args)
     return props
+
+
+def unseen(props: list[Proposal], kept: list[Proposal], overlap: float) -> list[Proposal]:
+    """The proposals that held every test but the context (``Proposal.unseen``), most changed first, less
+    those overlapping a kept one or an earlier one by > ``overlap`` of the smaller box (as ``suppress``):
+    changes this reference cannot tell from "not seen", for another reference to tell
+    (``detector.compare.confirm``)."""
+    out: list[Proposal] = []
+    for p in sorted((p for p in props if p.unseen), key=lambda p: -p.change):
+        others = [k.box for k in kept + out]
+        if others:
+            smaller = np.minimum(box_area([p.box])[0], box_area(others))
+            if (box_intersection([p.box], others)[0] > overlap * smaller).any():
+                continue
+        out.append(p)
+    return out
 
 
 def suppress(props: list[Proposal], overlap: float) -> list[Proposal]:

@@ -76,6 +76,10 @@ class Report(msgspec.Struct):
     n_matches: int = 0
     n_inliers: int = 0
     timings_ms: dict[str, float] = {}
+    # changes this comparison could not tell from "not seen": every test held but its reference's view of
+    # their surroundings; not anomalies. The multi-reference confirmation reports one when the next reference
+    # by pose finds it too (``detector.compare.confirm``), and sends none on (a published report has none)
+    unseen: list[Region] = []
 
     @property
     def anomalous(self) -> bool:

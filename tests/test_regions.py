@@ -21,6 +21,7 @@ from detector.regions import (
     propose,
     split_at_necks,
     suppress,
+    unseen,
     verify,
     verify_and_grow,
 )
@@ -389,6 +390,39 @@ def test_the_keypoint_rule_scales_with_the_box():
     large = one(117, 44)  # a TUM change-free pair's false region: margin 73, ratio 2.7
     assert large.n_unmatched - large.n_matched >= DEFAULT_CONF["margin"]
     assert large.why.startswith("keypoints: 117 unmatched, 44 matched")
+
+
+def test_a_change_whose_surroundings_the_reference_did_not_see_is_kept_aside_as_unseen():
+    """A proposal that holds every test but the context (the reference's keypoints around it found no
+    counterpart) is not a region of this comparison, but ``unseen``: the confirmation asks the next reference.
+    One that also fails another test is not, nor one that overlaps a kept region (``unseen``)."""
+    rng = np.random.default_rng(6)
+    scale = 0.5
+    q = rng.uniform(0, 255, (240, 320)).astype(np.float32)  # content with no counterpart in the reference
+    r = np.full((240, 320), 100, np.float32)
+    mask = np.zeros((240, 320), bool)
+    mask[60:180, 60:200] = True
+    r_kp = rng.uniform(0, 640, (800, 2)).astype(np.float32) * [1, 0.75]
+    in_box = (r_kp[:, 0] >= 120) & (r_kp[:, 0] < 400) & (r_kp[:, 1] >= 120) & (r_kp[:, 1] < 360)
+    c = dict(DEFAULT_CONF)
+
+    def one(n_unmatched: int = 60, change: float = 0.9, seen: bool = False) -> Proposal:
+        q_kp = np.c_[rng.uniform(122, 398, n_unmatched), rng.uniform(122, 358, n_unmatched)].astype(np.float32)
+        p = Proposal(mask, (60, 60, 200, 180), change)
+        r_matched = in_box | seen  # around the box: the reference's keypoints find their counterparts or not
+        verify([p], c, scale, q, r, q_kp, np.zeros(n_unmatched, bool), r_kp, r_matched, None, (1, 1))
+        return p
+
+    aside = one()
+    assert aside.why.startswith("surroundings not seen by the reference") and aside.unseen
+    assert one(seen=True).why == "" and not one(seen=True).unseen  # seen: a region of this comparison
+    assert not one(n_unmatched=5).unseen  # the keypoint rule fails too
+    faint = one(change=0.5)
+    assert "mean change 0.50" in faint.why and not faint.unseen  # a soft cue fails too
+    kept = Proposal(mask, (50, 50, 190, 170), 0.9)
+    elsewhere = Proposal(mask, (250, 10, 300, 50), 0.8, unseen=True)
+    assert unseen([aside, elsewhere, faint], [kept], 0.3) == [elsewhere]
+    assert unseen([aside, elsewhere], [], 0.3) == [aside, elsewhere]
 
 
 def test_h_maxima_is_skimages_bit_for_bit():

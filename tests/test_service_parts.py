@@ -186,6 +186,56 @@ def test_a_region_stands_unless_the_other_reference_holds_its_content():
     assert confirmed(first.regions, [], 0.1, (), content_present(first.regions, few, np.array([False, False]))) == []
 
 
+def test_a_change_the_first_reference_could_not_see_is_told_by_the_next_one():
+    """``Report.unseen``: changes for which every test held but the reference's view of their surroundings.
+    The confirmation reports one when the next reference's comparison finds a region there (its box), not a
+    region of that comparison elsewhere, nor one that shows a region already kept; without a second
+    comparison they stay untold, and no report leaves the confirmation with unseen changes."""
+    from detector.compare import NeedsRegions, wants_confirmation
+    from fleet.report import Report, cannot_compare
+
+    kept, told, untold = region((0, 0, 40, 40)), region((200, 200, 240, 240)), region((400, 300, 430, 330))
+    first = Report(status="ok", regions=[kept], unseen=[told, untold])
+    shown = region((205, 198, 245, 236))
+    second = Report(status="ok", regions=[region((2, 2, 42, 42)), shown, region((600, 10, 620, 30)),
+                                          region((0, 0, 60, 60))])  # the last one shows the kept region
+    out, by = confirm(first, [("other", lambda _need: (second, None))], 0.1)
+    assert by == "other" and out.regions == [kept, shown] and out.unseen == []
+    out, by = confirm(first, [("blurred", lambda _need: (cannot_compare("too few matches"), None))], 0.1)
+    assert by == "" and out.regions == [kept] and out.unseen == []
+    # a frame with nothing but an unseen change is worth the second comparison, in full where it sees it
+    alone = Report(status="ok", unseen=[told])
+    assert wants_confirmation(alone) and not wants_confirmation(Report(status="ok"))
+    need = NeedsRegions([], None, alone.unseen)
+    assert need([(150, 150), (300, 150), (300, 300), (150, 300)], None)
+    assert not need([(0, 0), (100, 0), (100, 100), (0, 100)], None)  # its view does not reach the change
+    assert confirm(alone, [("other", lambda _need: (second, None))], 0.1)[0].regions == [shown]
+
+
+def test_a_published_report_carries_no_unseen_changes():
+    """The service's call (``against_references``): with one candidate there is nothing to tell unseen
+    changes by; they are dropped, the regions stand."""
+    from detector.compare import against_references
+    from fleet import messages
+    from fleet.geometry import Pose
+    from fleet.report import Report
+
+    class Stub:
+        backend = type("B", (), {"name": "stub"})()
+
+        def extract(self, _image):
+            return None
+
+        def compare_traced(self, *_a, **_k):
+            return Report(status="ok", regions=[region((0, 0, 40, 40))], unseen=[region((90, 90, 99, 99))]), None
+
+    kf = messages.Keyframe("k0", "front", 0.0, Pose(), 0.0, 0.0, b"", None)
+    feats = type("F", (), {"keypoints": np.zeros((0, 2), np.float32)})()
+    report, by, _, _ = against_references(Stub(), np.zeros((4, 4, 3), np.uint8), feats,
+                                          messages.ReferenceReply([kf]), 0.5, lambda _kf: np.zeros((4, 4, 3)), 0.1)
+    assert by == "" and report.regions == [region((0, 0, 40, 40))] and report.unseen == []
+
+
 def test_problems_are_counted_every_time_and_logged_rarely(caplog):
     stats = ServiceStats("d1", ["r1"])
     with caplog.at_level("WARNING", logger="detector.publish"):
