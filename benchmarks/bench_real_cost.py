@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from detector.evaluate import build_jobs, default_conf
     from detector.features import get_backend
-    from detector.pipeline import DEFAULT_CONF, Pipeline
+    from detector.pipeline import Pipeline
+    from detector.presets import DEFAULT_CONF
     from fleet.dataset import load_dataset
 
     torch.set_num_threads(1)

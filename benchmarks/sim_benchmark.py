@@ -65,7 +65,7 @@ def parse_sites(text: str, seed: int) -> list[tuple[str, str, int]]:
 def methods(backends: list[str] | None) -> list[tuple[str, str, str | None]]:
     """(label, preset, backend) for every method to compare; backend None = the preset's own."""
     from detector.features import BACKENDS
-    from detector.pipeline import DEFAULT_CONF
+    from detector.presets import DEFAULT_CONF
 
     out: list[tuple[str, str, str | None]] = [("paper", "paper", None), ("default", "default", None),
                                               ("homography", "homography", None)]  # the first default

@@ -112,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
         with_method,
     )
     from detector.features import FeatureError
-    from detector.pipeline import Pipeline, read_image, resolve_conf
+    from detector.pipeline import Pipeline, read_image
+    from detector.presets import resolve_conf
     from fleet.conf import ConfigError
 
     def fail(msg: str) -> int:

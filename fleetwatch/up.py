@@ -341,7 +341,7 @@ def check_detector_conf(conf: FleetConfig) -> None:
     """Backend name, preset and ``[detector.pipeline]`` settings, checked without loading any model
     (the store would otherwise find a typo only after simulating the clean run)."""
     from detector.features import backend_spec
-    from detector.pipeline import resolve_conf
+    from detector.presets import resolve_conf
 
     backend_spec(conf.detector.backend)
     resolve_conf(conf.detector.preset, conf.detector.pipeline or None)

@@ -47,7 +47,7 @@ def test_eval_cli_end_to_end(tmp_path: Path, mode: str) -> None:
     m = json.loads((out / "metrics.json").read_text())
     n = 8 if mode == "runs" else 6  # --limit 8 of 12 query frames; pairs mode has 6 labelled pairs
     assert m["mode"] == mode and m["frames_scored"] == n and m["preset"] == "default"
-    from detector.pipeline import DEFAULT_CONF
+    from detector.presets import DEFAULT_CONF
 
     assert m["backend"] == (DEFAULT_CONF["backend"] if mode == "runs" else "sift")
     assert m["metrics"]["frames"] == n and "object" in m["trivial_full_frame"]

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from detector.features import get_backend
-from detector.pipeline import PRESETS, Pipeline
+from detector.pipeline import Pipeline
+from detector.presets import PRESETS
 from detector.synth import make_pair
 from fleet.conf import ConfigError
 from fleet.geometry import iou as box_iou
