@@ -82,8 +82,7 @@ the background between them joins into frame-sized components, and cutting them 
    reference), and the descriptor peak cannot fall below the seed's. So is the kind, which the two-way NCC
    decides: over the grown box the content both images share (a bowl's rim around a new pear) tips it.
    Only a basin that passed on its own grows, and only when it is the one verified basin among those
-   touching ones: two
-   objects that each passed stay two, objects joined by a neck stay apart (``split_at_necks``), and
+   touching ones: two objects that each passed stay two, objects joined by a neck stay apart (``split_at_necks``), and
    fragments none of which passed make nothing (joining every touching basin was tried: it merged two
    objects side by side on the dev set and added large false regions on the TUM change-free pairs,
    BENCHMARKS.md). Then (``suppress``) a proposal overlapping a more changed one (a grown one first) by
