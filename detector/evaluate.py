@@ -735,7 +735,8 @@ def render_report(r: dict[str, Any]) -> str:
         L += ["", "![F1 vs Δ](f1_vs_delta.png)"]
     L += ["", "![recall by kind](recall_by_kind.png) ![recall by size](recall_by_size.png)", ""]
     if r.get("panels"):
-        L += ["## Worst frames (GT green, predictions red; `_steps`: the pipeline's own step panel)", ""]
+        L += ["## Worst frames (GT green, predictions red; `_steps`: the pipeline's own step panel, the comparison "
+              "with the first reference before the confirmation)", ""]
         L += [f"![{p}]({p})" for p in r["panels"]] + [""]
     L += ["## Input problems (not scored)", ""]
     if r["problems"]:

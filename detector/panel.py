@@ -80,6 +80,9 @@ def render_panel(ref: np.ndarray, query: np.ndarray, report: Report, trace: Trac
         sel = _tint(sel, m, COLORS["segment"], 0.6)
 
     res = query.copy()
+    for r in report.unseen:  # for the next reference to tell (detector.compare): thin, grey
+        x0, y0, x1, y1 = r.bbox
+        cv2.rectangle(res, (x0, y0), (x1 - 1, y1 - 1), (160, 160, 160), 1)
     for r in report.regions:
         x0, y0, x1, y1 = r.bbox
         cv2.rectangle(res, (x0, y0), (x1 - 1, y1 - 1), _colour(r), 2)
@@ -96,7 +99,8 @@ def render_panel(ref: np.ndarray, query: np.ndarray, report: Report, trace: Trac
         _title(ov, f"overlap ({report.n_inliers} inliers)" if report.n_inliers else "overlap"),
         _title(seg, seg_title),
         _title(sel, f"selected segments ({len(trace.selected)})"),
-        _title(res, f"result: {len(report.regions)} region(s)"),
+        _title(res, f"result: {len(report.regions)} region(s)"
+               + (f", {len(report.unseen)} unseen (grey: for the next reference)" if report.unseen else "")),
         _title(np.zeros_like(query), status),
     ]
     timing = ", ".join(f"{k} {v:.0f}" for k, v in report.timings_ms.items())
