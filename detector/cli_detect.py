@@ -126,6 +126,11 @@ def run(args: argparse.Namespace) -> int:
         for r in report.regions:
             print(f"  {r.kind:8s} bbox={r.bbox} score={r.score:.2f} source={r.source}"
                   + (f" label={r.label}" if r.label else ""))
+        if report.unseen:  # the service asks the next reference about these (detector.compare)
+            print(f"{len(report.unseen)} change(s) this reference cannot tell: every test held but its view of "
+                  "their surroundings (not reported; a second reference would decide)")
+            for r in report.unseen:
+                print(f"  unseen   bbox={r.bbox} score={r.score:.2f}")
     else:
         print(f"cannot compare: {report.reason}")
     if args.out:
