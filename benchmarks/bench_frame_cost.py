@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     def run(pipe: Pipeline, img: np.ndarray, reply: messages.ReferenceReply, fast_path: bool):
         c0 = time.thread_time()
         qf = pipe.extract(img) if fast_path else be.extract(img)
-        rep, _, _, _ = against_references(  # the service's own call (FrameComparison.process)
+        rep, _, _, _, _ = against_references(  # the service's own call (FrameComparison.process)
             pipe, img, qf, reply, reply.delta, lambda kf: images.decode(kf.jpeg, "jpeg"),
             float(SERVICE_CONF["confirm_iou"]), use_method=args.method == "store", use_dense=fast_path)
         return (time.thread_time() - c0) * 1e3, msgspec.structs.replace(rep, timings_ms={})

@@ -22,6 +22,11 @@ frames cost one comparison; and it stops after matching when no region is one it
 view and its content held: ``NeedsRegions``), the usual case for a real change, because its own regions
 could then change nothing.
 
+**A reference that cannot be compared** (its keyframe unreadable, blurred, with too few matches or too little
+overlap) gives way to the next candidate by pose, and the first that compares is the frame's reference
+(``against_references``; ``fleetwatch eval`` does the same); only when none compares is the frame
+``cannot_compare``, with the best candidate's reason.
+
 **Changes the first reference could not see.** A comparison sets aside, as ``Report.unseen``, the changes
 for which every test held but one: its reference's keypoints around them found no counterpart, so it
 cannot tell a change there from a place it never saw (``detector.regions``, the context test). The next
@@ -212,14 +217,18 @@ def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[NeedsRegions]
 def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, reply: messages.ReferenceReply,
                        delta: float, decode: Callable[[messages.Keyframe], np.ndarray | None],
                        confirm_iou: float | None, use_method: bool = True, use_dense: bool = True
-                       ) -> tuple[Report, str, float, float]:
+                       ) -> tuple[Report, str, float, float, int]:
     """One frame against the store's candidates, as the service compares it: the best candidate, then the
-    multi-reference confirmation (``confirm``) against the next ones when it found regions.
+    multi-reference confirmation (``confirm``) against the next ones when it found regions (or unseen changes).
 
-    ``decode(keyframe)``: its image (None: unreadable); ``confirm_iou`` None: no confirmation; ``use_method``:
-    compare by the camera's calibrated method (``ReferenceReply.method``); ``use_dense``: use the store's dense
-    maps. Returns the report, the confirming reference ("" when none), and the ms spent on the first
-    comparison and on the confirmation. ``benchmarks/bench_frame_cost.py`` times this same call."""
+    A candidate that cannot be compared (an unreadable keyframe, a blurred one with too few matches, too little
+    overlap) is not the last word: the next ones by pose are tried in turn, and the first that compares is the
+    frame's reference; when none does, the best candidate's reason is reported. ``decode(keyframe)``: its image
+    (None: unreadable); ``confirm_iou`` None: no confirmation; ``use_method``: compare by the camera's
+    calibrated method (``ReferenceReply.method``); ``use_dense``: use the store's dense maps. Returns the
+    report, the confirming reference ("" when none), the ms spent on the comparison (with the candidates that
+    could not be compared) and on the confirmation, and the index of the candidate compared (0 when none
+    could be). ``benchmarks/bench_frame_cost.py`` times this same call."""
     backend = pipeline.backend.name
 
     def compare(kf: messages.Keyframe, needed: NeedsRegions | None = None) -> Second:
@@ -237,14 +246,23 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
 
     t0 = time.perf_counter()
     report, _ = compare(reply.candidates[0])
+    used = 0
+    for i, kf in enumerate(reply.candidates[1:], 1):
+        if report.status == "ok":
+            break
+        other, _ = compare(kf)
+        if other.status == "ok":
+            report, used = other, i
+            log.debug("reference %s could not be compared; %s was", reply.candidates[0].keyframe_id, kf.keyframe_id)
     t_compare = (time.perf_counter() - t0) * 1e3
     confirmed_by = ""
-    if confirm_iou is not None and wants_confirmation(report) and len(reply.candidates) >= 2:
-        report, confirmed_by = confirm(report, ((o.keyframe_id, lambda need, o=o: compare(o, need))
-                                                for o in reply.candidates[1:]), confirm_iou, qf.keypoints)
+    rest = reply.candidates[used + 1:]
+    if confirm_iou is not None and wants_confirmation(report) and rest:
+        report, confirmed_by = confirm(report, ((o.keyframe_id, lambda need, o=o: compare(o, need)) for o in rest),
+                                       confirm_iou, qf.keypoints)
     elif report.unseen:  # untold: a published report carries anomalies only
         report = msgspec.structs.replace(report, unseen=[])
-    return report, confirmed_by, t_compare, (time.perf_counter() - t0) * 1e3 - t_compare
+    return report, confirmed_by, t_compare, (time.perf_counter() - t0) * 1e3 - t_compare, used
 
 
 def _cpu_ms(pipeline: Any) -> float:
@@ -407,11 +425,11 @@ class FrameComparison:
             return fail(why, camera_pose=pose)
         self.stats.set_delta(frame.robot_id, frame.camera, delta)
 
-        best = reply.candidates[0]
-        report, confirmed_by, t_compare, t_confirm = against_references(
+        report, confirmed_by, t_compare, t_confirm, used = against_references(
             pipeline, img, qf, reply, delta, self._reference_image,
             float(self.sc["confirm_iou"]) if self.sc["confirm"] else None,
             use_method=self.conf.detector.method == "store")
+        best = reply.candidates[used]  # the reference the frame was compared with
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync
         # cpu_ms: CPU time of the vision work (the worker process's, or this thread's in process)

@@ -308,11 +308,11 @@ def _score(job: Job, gt: GroundTruth, size: tuple[int, int], boxes: list, polygo
     )
 
 
-def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: Any, delta: float,
-             cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]], iou: float,
-             mkw: dict[str, Any]) -> tuple[Any, str]:
+def _confirm(pipeline: Any, report: Any, others: list[tuple[Any, Callable[[], np.ndarray]]], query: np.ndarray,
+             q_feats: Any, delta: float, cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]],
+             iou: float, mkw: dict[str, Any]) -> tuple[Any, str]:
     """The detector service's multi-reference confirmation (``detector.compare.confirm``) over the frame's
-    other references by pose."""
+    other references by pose (``others``: those after the one compared)."""
     from detector.compare import confirm
 
     def against(key: Any, load: Callable[[], np.ndarray], need: Any) -> Any:
@@ -324,7 +324,7 @@ def _confirm(pipeline: Any, report: Any, job: Job, query: np.ndarray, q_feats: A
                                              regions_needed=need, **mkw)
         return rep, getattr(trace, "query_matched", None)
 
-    return confirm(report, ((str(k[1]), lambda need, k=k, ld=ld: against(k, ld, need)) for k, ld in job.others),
+    return confirm(report, ((str(k[1]), lambda need, k=k, ld=ld: against(k, ld, need)) for k, ld in others),
                    iou, None if q_feats is None else q_feats.keypoints)
 
 
@@ -407,8 +407,18 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
             t = time.perf_counter()
             q_feats = timed_extract(query)
             report = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=delta, **mkw)
-            if conf["confirm"] and wants_confirmation(report) and job.others:
-                report, rec["confirmed_by"] = _confirm(pipeline, report, job, query, q_feats, delta, cached,
+            others = list(job.others)
+            while report.status != "ok" and others:  # as the service: the next reference by pose that compares
+                key, load = others.pop(0)
+                try:
+                    img, feats = cached(key, load)
+                except DatasetError:
+                    continue
+                other = pipeline.compare(img, query, ref_feats=feats, query_feats=q_feats, delta=delta, **mkw)
+                if other.status == "ok":
+                    report, rec["compared_with"] = other, str(key[1])
+            if conf["confirm"] and wants_confirmation(report) and others:
+                report, rec["confirmed_by"] = _confirm(pipeline, report, others, query, q_feats, delta, cached,
                                                        float(conf["confirm_iou"]), mkw)
             timings["compare_total"].append((time.perf_counter() - t) * 1e3)
             for k, v in (report.timings_ms or {}).items():

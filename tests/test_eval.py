@@ -133,6 +133,32 @@ def test_evaluate_runs_mode_end_to_end(tmp_path: Path) -> None:
     assert all((out / p).is_file() for p in r["panels"])
 
 
+class BlankRefusingDetector(DiffDetector):
+    """The stand-in, refusing a blank reference as the pipeline does (too few keypoints in it)."""
+
+    def compare(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None) -> Report:
+        if ref_image.std() < 1:
+            return cannot_compare("too few keypoints in the reference (0 < 8): blank, dark, blurred or "
+                                  "textureless frame")
+        return super().compare(ref_image, query_image, ref_feats, query_feats, delta)
+
+
+def test_a_frame_whose_reference_cannot_be_compared_is_compared_with_the_next_by_pose(tmp_path: Path) -> None:
+    """As the service does: a reference keyframe that cannot be compared (here a blank one) gives way to the
+    next one by pose, so its query frames are still scored; the record names the reference compared."""
+    root = make_runs_dataset(tmp_path / "ds")
+    jobs, _, _ = build_jobs(load_dataset(root), merge_conf(default_conf, {}, "eval"))
+    blank = next(j for j in jobs if j.ref_key is not None and j.others).ref_key[1]
+    path = root / "reference" / f"frames/{blank:06d}.png"
+    cv2.imwrite(str(path), np.full_like(cv2.imread(str(path)), 127))
+    r = evaluate(root, tmp_path / "out", {"progress": False, "delta_subset": 0, "panels": 0},
+                 pipeline=BlankRefusingDetector())
+    recs = [json.loads(x) for x in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
+    fell_back = [x for x in recs if x.get("reference") == blank]
+    assert fell_back and all(x["status"] == "ok" and x["compared_with"] != str(blank) for x in fell_back)
+    assert r["metrics"]["cannot_compare_frames"] == 1  # only the frame with no reference near it
+
+
 class MethodDetector(DiffDetector):
     """The stand-in as a parallax-method pipeline: it records the ``method`` of every comparison, and its
     "homography method" adds ``loud`` false regions to every report (a room it cannot register)."""

@@ -231,9 +231,49 @@ def test_a_published_report_carries_no_unseen_changes():
 
     kf = messages.Keyframe("k0", "front", 0.0, Pose(), 0.0, 0.0, b"", None)
     feats = type("F", (), {"keypoints": np.zeros((0, 2), np.float32)})()
-    report, by, _, _ = against_references(Stub(), np.zeros((4, 4, 3), np.uint8), feats,
+    report, by, _, _, _ = against_references(Stub(), np.zeros((4, 4, 3), np.uint8), feats,
                                           messages.ReferenceReply([kf]), 0.5, lambda _kf: np.zeros((4, 4, 3)), 0.1)
     assert by == "" and report.regions == [region((0, 0, 40, 40))] and report.unseen == []
+
+
+def test_a_reference_that_cannot_be_compared_gives_way_to_the_next_by_pose():
+    """The service's call: an unreadable or blurred best candidate is not the last word. The first candidate
+    that compares is the frame's reference (its index returned, for the report's reference id and images),
+    the confirmation uses the ones after it; when none compares, the best one's reason is reported."""
+    from detector.compare import against_references
+    from fleet import messages
+    from fleet.geometry import Pose
+    from fleet.report import Report, cannot_compare
+
+    seen = []
+
+    class Stub:
+        backend = type("B", (), {"name": "stub"})()
+
+        def extract(self, _image):
+            return None
+
+        def compare_traced(self, ref, *_a, **_k):
+            seen.append(int(ref[0, 0, 0]))
+            if ref[0, 0, 0] == 1:  # the blurred keyframe
+                return cannot_compare("too few matches above Δ=0.5 (3 < 12)"), None
+            return Report(status="ok", regions=[region((0, 0, 40, 40))]), None
+
+    images = {"unreadable": None, "blurred": np.ones((4, 4, 3), np.uint8), "good": np.full((4, 4, 3), 2, np.uint8),
+              "next": np.full((4, 4, 3), 3, np.uint8)}
+    kfs = [messages.Keyframe(k, "front", 0.0, Pose(), 0.0, 0.0, b"", None) for k in images]
+    feats = type("F", (), {"keypoints": np.zeros((0, 2), np.float32)})()
+
+    def run(candidates):
+        seen.clear()
+        return against_references(Stub(), np.zeros((4, 4, 3), np.uint8), feats, messages.ReferenceReply(candidates),
+                                  0.5, lambda kf: images[kf.keyframe_id], 0.1)
+
+    report, by, _, _, used = run(kfs)
+    assert report.status == "ok" and used == 2 and by == "next" and seen == [1, 2, 3]
+    report, by, _, _, used = run(kfs[:2])  # none compares: the best candidate's reason
+    assert report.status == "cannot_compare" and used == 0 and by == ""
+    assert report.reason == "reference unreadable does not decode"
 
 
 def test_problems_are_counted_every_time_and_logged_rarely(caplog):
