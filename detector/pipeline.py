@@ -34,7 +34,8 @@ clean frames a revisit's baseline apart (all false: nothing changed), that camer
 (``compare(..., method="homography")``, passed by the store's reply and by ``fleetwatch eval``); elsewhere
 by the preset's method. The ``paper`` preset is never switched.
 
-What was measured for each choice, and the history of the numbers, is in BENCHMARKS.md (scripts:
+Every setting, with the reason for its value, and the presets are in ``detector.presets``. What was measured
+for each choice, and the history of the numbers, is in BENCHMARKS.md (scripts:
 ``benchmarks/real_benchmark.py`` for real revisits and change-free real pairs with parallax,
 ``benchmarks/sim_benchmark.py`` for the simulator).
 
