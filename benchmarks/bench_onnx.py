@@ -7,7 +7,8 @@ The backbone (``kornia.feature.XFeat.net``, the registry weights) is exported on
 ONNX exporter (opset 17, fixed 640×480 input) and run by ONNX Runtime's CPU execution provider with one
 intra-op thread, beside torch eager in fp32 — the network as loaded (contiguous weights), in channels_last,
 and as the backend builds it by default (``channels_last = true``, ``fold_batchnorm = true``: channels_last
-with each BatchNorm folded into its convolution) — and under bfloat16 autocast, one thread, on four generated
+with each BatchNorm folded into its convolution), the default with two frames batched into one forward pass
+(as several robots' frames could be; per frame), and under bfloat16 autocast, one thread, on four generated
 640×480 frames; CPU time of the call (median per round). The largest differences of the dense descriptor
 output against the network as loaded are printed. The backend's ``runtime = "onnxruntime"``
 (``detector.ort``) runs the same export inside ``extract``; its cost in the service's own call is
@@ -71,6 +72,16 @@ def main(argv: list[str] | None = None) -> int:
             out.append((time.thread_time() - c) * 1e3)
         return float(np.median(out))
 
+    def batched_ms(model: torch.nn.Module) -> float:  # two frames in one forward pass, per frame
+        out = []
+        for a, b in zip(tensors[0::2], tensors[1::2], strict=True):
+            x = torch.cat([a, b]).contiguous(memory_format=torch.channels_last)
+            c = time.thread_time()
+            with torch.inference_mode():
+                model(x)
+            out.append((time.thread_time() - c) * 1e3 / 2)
+        return float(np.median(out))
+
     def ort_ms() -> float:
         out = []
         for t in tensors:
@@ -79,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             out.append((time.process_time() - c) * 1e3)
         return float(np.median(out))
 
-    rows = [(torch_ms(flat), torch_ms(cl), torch_ms(net), torch_ms(flat, True), ort_ms())
+    rows = [(torch_ms(flat), torch_ms(cl), torch_ms(net), batched_ms(net), torch_ms(flat, True), ort_ms())
             for _ in range(max(1, args.rounds))]
     with torch.inference_mode():
         ref = flat(tensors[-1])[0].numpy()
@@ -90,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"`python benchmarks/bench_onnx.py --rounds {args.rounds}`: onnxruntime {ort.__version__}, torch "
           f"{torch.__version__}, one thread, load average {os.getloadavg()[0]:.2f}; CPU ms per 640×480 frame\n")
-    print("| round | torch fp32 as loaded | channels_last | channels_last, BatchNorm folded (default) | torch bf16 "
-          "autocast | ONNX Runtime fp32 |\n|---|---|---|---|---|---|")
+    print("| round | torch fp32 as loaded | channels_last | channels_last, BatchNorm folded (default) | the default, "
+          "two frames in one pass (per frame) | torch bf16 autocast | ONNX Runtime fp32 |\n" + "|---" * 7 + "|")
     for i, r in enumerate(rows, 1):
         print("| " + " | ".join([str(i)] + [f"{v:.1f}" for v in r]) + " |")
     print(f"\nlargest difference of the dense descriptors from the network as loaded: channels_last {diff_cl:.2e}, "
