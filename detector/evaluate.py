@@ -609,9 +609,12 @@ def _panels(out: Path, jobs: list[Job], records: list[dict[str, Any]], n: int, p
     names = []
     for k, r in enumerate(worst):
         job = by_frame[r["frame"]]
+        load_ref = job.load_ref
+        if r.get("compared_with"):  # the first reference could not be compared: the one that was
+            load_ref = next((ld for k, ld in job.others if str(k[1]) == r["compared_with"]), load_ref)
         try:
             query = job.load_query()
-            ref = job.load_ref() if job.load_ref is not None else None
+            ref = load_ref() if load_ref is not None else None
         except DatasetError:
             continue
         title = (f"{r['frame']}  TP {r['tp']} FP {r['fp']} FN {r['fn']}  {r['status']}"

@@ -151,12 +151,13 @@ def test_a_frame_whose_reference_cannot_be_compared_is_compared_with_the_next_by
     blank = next(j for j in jobs if j.ref_key is not None and j.others).ref_key[1]
     path = root / "reference" / f"frames/{blank:06d}.png"
     cv2.imwrite(str(path), np.full_like(cv2.imread(str(path)), 127))
-    r = evaluate(root, tmp_path / "out", {"progress": False, "delta_subset": 0, "panels": 0},
+    r = evaluate(root, tmp_path / "out", {"progress": False, "delta_subset": 0, "panels": 12},
                  pipeline=BlankRefusingDetector())
     recs = [json.loads(x) for x in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
     fell_back = [x for x in recs if x.get("reference") == blank]
     assert fell_back and all(x["status"] == "ok" and x["compared_with"] != str(blank) for x in fell_back)
     assert r["metrics"]["cannot_compare_frames"] == 1  # only the frame with no reference near it
+    assert all((tmp_path / "out" / p).is_file() for p in r["panels"])  # drawn with the reference compared
 
 
 class MethodDetector(DiffDetector):
