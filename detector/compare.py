@@ -184,6 +184,20 @@ def confirmed(regions: Sequence[Region], others: Sequence[Region], iou: float,
 Second = tuple[Report, "np.ndarray | None"]  # a comparison against another reference + its query_matched flags
 
 
+def first_that_compares(report: Report, others: Iterable[Callable[[], Report | None]]) -> tuple[Report, int]:
+    """``report`` when it compares (``ok``), else the first of the comparisons against the next references that
+    does (None: that reference could not be read), with its place: 0 for ``report``, i for the i-th of
+    ``others``. When none compares, ``report`` (the best reference's reason) and 0. The service
+    (``against_references``) and ``fleetwatch eval`` both choose so."""
+    if report.status == "ok":
+        return report, 0
+    for i, run in enumerate(others, 1):
+        other = run()
+        if other is not None and other.status == "ok":
+            return other, i
+    return report, 0
+
+
 def wants_confirmation(report: Report) -> bool:
     """Whether another reference can change ``report``: it has regions to confirm, or ``unseen`` changes."""
     return report.status == "ok" and bool(report.regions or report.unseen)
@@ -245,15 +259,11 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
         return rep, getattr(trace, "query_matched", None)
 
     t0 = time.perf_counter()
-    report, _ = compare(reply.candidates[0])
-    used = 0
-    for i, kf in enumerate(reply.candidates[1:], 1):
-        if report.status == "ok":
-            break
-        other, _ = compare(kf)
-        if other.status == "ok":
-            report, used = other, i
-            log.debug("reference %s could not be compared; %s was", reply.candidates[0].keyframe_id, kf.keyframe_id)
+    report, used = first_that_compares(compare(reply.candidates[0])[0],
+                                       (lambda kf=kf: compare(kf)[0] for kf in reply.candidates[1:]))
+    if used:
+        log.debug("reference %s could not be compared; %s was", reply.candidates[0].keyframe_id,
+                  reply.candidates[used].keyframe_id)
     t_compare = (time.perf_counter() - t0) * 1e3
     confirmed_by = ""
     rest = reply.candidates[used + 1:]

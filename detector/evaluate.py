@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from detector.compare import wants_confirmation
+from detector.compare import first_that_compares, wants_confirmation
 from detector.metrics import DEFINITIONS, FrameScore, score_frame, summarize
 from fleet.conf import ConfigError, merge_conf
 from fleet.dataset import Dataset, DatasetError, GroundTruth, Problem, Run, load_dataset
@@ -407,16 +407,19 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
             t = time.perf_counter()
             q_feats = timed_extract(query)
             report = pipeline.compare(ref_img, query, ref_feats=ref_feats, query_feats=q_feats, delta=delta, **mkw)
-            others = list(job.others)
-            while report.status != "ok" and others:  # as the service: the next reference by pose that compares
-                key, load = others.pop(0)
+            def against(key: Any, load: Callable[[], np.ndarray], query: np.ndarray = query,
+                        q_feats: Any = q_feats) -> Any:
                 try:
                     img, feats = cached(key, load)
                 except DatasetError:
-                    continue
-                other = pipeline.compare(img, query, ref_feats=feats, query_feats=q_feats, delta=delta, **mkw)
-                if other.status == "ok":
-                    report, rec["compared_with"] = other, str(key[1])
+                    return None
+                return pipeline.compare(img, query, ref_feats=feats, query_feats=q_feats, delta=delta, **mkw)
+
+            # as the service: when this reference cannot be compared, the next by pose that can
+            report, used = first_that_compares(report, (lambda k=k, ld=ld: against(k, ld) for k, ld in job.others))
+            if used:
+                rec["compared_with"] = str(job.others[used - 1][0][1])
+            others = list(job.others[used:])
             if conf["confirm"] and wants_confirmation(report) and others:
                 report, rec["confirmed_by"] = _confirm(pipeline, report, others, query, q_feats, delta, cached,
                                                        float(conf["confirm_iou"]), mkw)

@@ -477,31 +477,30 @@ def verify_and_grow(props: list[Proposal], c: dict[str, Any], *args: Any) -> lis
     return props
 
 
-def unseen(props: list[Proposal], kept: list[Proposal], overlap: float) -> list[Proposal]:
-    """The proposals that held every test but the context (``Proposal.unseen``), most changed first, less
-    those overlapping a kept one or an earlier one by > ``overlap`` of the smaller box (as ``suppress``):
-    changes this reference cannot tell from "not seen", for another reference to tell
-    (``detector.compare.confirm``)."""
+def _apart(ordered: list[Proposal], overlap: float, taken: list[Proposal] | None = None) -> list[Proposal]:
+    """``ordered`` taken greedily, each unless it overlaps one already taken (or one of ``taken``) by >
+    ``overlap`` of the smaller box."""
+    before = list(taken or [])
     out: list[Proposal] = []
-    for p in sorted((p for p in props if p.unseen), key=lambda p: -p.change):
-        others = [k.box for k in kept + out]
-        if others:
-            smaller = np.minimum(box_area([p.box])[0], box_area(others))
-            if (box_intersection([p.box], others)[0] > overlap * smaller).any():
+    for p in ordered:
+        boxes = [k.box for k in before + out]
+        if boxes:
+            smaller = np.minimum(box_area([p.box])[0], box_area(boxes))
+            if (box_intersection([p.box], boxes)[0] > overlap * smaller).any():
                 continue
         out.append(p)
     return out
 
 
+def unseen(props: list[Proposal], kept: list[Proposal], overlap: float) -> list[Proposal]:
+    """The proposals that held every test but the context (``Proposal.unseen``), most changed first, less
+    those overlapping a kept one or an earlier one by > ``overlap`` of the smaller box (as ``suppress``):
+    changes this reference cannot tell from "not seen", for another reference to tell
+    (``detector.compare.confirm``)."""
+    return _apart(sorted((p for p in props if p.unseen), key=lambda p: -p.change), overlap, kept)
+
+
 def suppress(props: list[Proposal], overlap: float) -> list[Proposal]:
     """Kept proposals, grown ones (``grow``) first, then the most changed; one that overlaps a kept one by >
     ``overlap`` of the smaller box goes (a grown region replaces the basin it grew from)."""
-    keep: list[Proposal] = []
-    for p in sorted((p for p in props if not p.why), key=lambda p: (p.members == 1, -p.change)):
-        if keep:
-            boxes = [k.box for k in keep]
-            smaller = np.minimum(box_area([p.box])[0], box_area(boxes))
-            if (box_intersection([p.box], boxes)[0] > overlap * smaller).any():
-                continue
-        keep.append(p)
-    return keep
+    return _apart(sorted((p for p in props if not p.why), key=lambda p: (p.members == 1, -p.change)), overlap)

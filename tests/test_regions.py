@@ -365,17 +365,24 @@ def test_a_printed_objects_fragments_are_verified_into_one_region_as_the_pipelin
     assert [(k.box, k.members) for k in kept] == [((40, 30, 60, 50), 1)]
 
 
+def _new_object_scene(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Working-scale (0.5) grey query with content the flat reference lacks, a proposal mask over
+    [60:180, 60:200] (box (60, 60, 200, 180)), and 800 reference keypoints over the full-resolution frame."""
+    q = rng.uniform(0, 255, (240, 320)).astype(np.float32)  # content with no counterpart in the reference
+    r = np.full((240, 320), 100, np.float32)
+    mask = np.zeros((240, 320), bool)
+    mask[60:180, 60:200] = True
+    r_kp = rng.uniform(0, 640, (800, 2)).astype(np.float32) * [1, 0.75]
+    return q, r, mask, r_kp
+
+
 def test_the_keypoint_rule_scales_with_the_box():
     """A new object hides what the reference saw behind it: few static matches in its box, whatever its
     size. A big box over parallax the registration missed holds many and passes any fixed margin; the
     ratio refuses it."""
     rng = np.random.default_rng(5)
     scale = 0.5
-    q = rng.uniform(0, 255, (240, 320)).astype(np.float32)  # content with no counterpart in the reference
-    r = np.full((240, 320), 100, np.float32)
-    mask = np.zeros((240, 320), bool)
-    mask[60:180, 60:200] = True
-    r_kp = rng.uniform(0, 640, (800, 2)).astype(np.float32) * [1, 0.75]
+    q, r, mask, r_kp = _new_object_scene(rng)
     r_matched = np.ones(len(r_kp), bool)  # surroundings seen: only the keypoint rule decides
 
     def one(n_unmatched, n_matched):
@@ -398,11 +405,7 @@ def test_a_change_whose_surroundings_the_reference_did_not_see_is_kept_aside_as_
     One that also fails another test is not, nor one that overlaps a kept region (``unseen``)."""
     rng = np.random.default_rng(6)
     scale = 0.5
-    q = rng.uniform(0, 255, (240, 320)).astype(np.float32)  # content with no counterpart in the reference
-    r = np.full((240, 320), 100, np.float32)
-    mask = np.zeros((240, 320), bool)
-    mask[60:180, 60:200] = True
-    r_kp = rng.uniform(0, 640, (800, 2)).astype(np.float32) * [1, 0.75]
+    q, r, mask, r_kp = _new_object_scene(rng)
     in_box = (r_kp[:, 0] >= 120) & (r_kp[:, 0] < 400) & (r_kp[:, 1] >= 120) & (r_kp[:, 1] < 360)
     c = dict(DEFAULT_CONF)
 
