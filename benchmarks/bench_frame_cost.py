@@ -25,7 +25,9 @@ how many of the confirmation's second comparisons stopped after matching (``dete
 ``[onnx]`` extra; the store and the other two paths then run torch), its reports compared with the torch
 fast path's. ``--contiguous`` adds the fast path as it was before XFeat's backbone went channels_last with
 its BatchNorms folded and its non-maximum suppression to OpenCV (``detector.learned.strict_maxima``), so the
-three are measured in one process.
+three are measured in one process. ``--ahead`` adds the service's matching ahead (``detector.compare.Spares``):
+two worker processes, the frame compared on one while the other matches the next reference, against the same
+worker alone — wall ms from the query's features to the report (what the frame waits), reports compared.
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--onnx", action="store_true",
                     help="also the fast path with XFeat's network in ONNX Runtime (backend runtime = \"onnxruntime\", "
                          "the [onnx] extra); its reports are compared with the torch fast path's")
+    ap.add_argument("--ahead", action="store_true",
+                    help="also the comparisons in two worker processes, the next reference matched ahead on the "
+                         "idle one, against one worker alone: wall ms per frame, reports compared")
     args = ap.parse_args(argv)
 
     import cv2
@@ -147,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
             same_onnx += "onnx" in reps and reps["onnx"] == reps["fast"]
             same_contiguous += "contiguous" in reps and reps["contiguous"] == reps["fast"]
     n = len(jobs) * max(1, args.rounds)
+    ahead_rows = _ahead(conf, jobs, args.rounds, float(SERVICE_CONF["confirm_iou"]), args.method == "store") \
+        if args.ahead else None
     chosen = {r.method for _, r in jobs}
     preset_s = f"the preset's ({conf.detector.preset})"
     method = (f"the store's for this camera: {', '.join(sorted(m or preset_s for m in chosen))}"
@@ -169,11 +176,64 @@ def main(argv: list[str] | None = None) -> int:
         if k not in cpu:
             continue
         print(f"| {label} | {med[k]:.0f} | {mean[k]:.0f} | {med[k] / med['sift']:.2f} |")
+    if ahead_rows is not None:
+        wall, same_ahead, used, ahead_cpu = ahead_rows
+        print(f"\nIn worker processes (`--ahead`): wall ms from the query's features to the report, one worker alone "
+              f"against two with the next reference matched ahead on the idle one; reports identical in "
+              f"{same_ahead} of {n}; matchings ahead used by the confirmation in {used} of {n}, CPU of a matching "
+              f"ahead {np.median(ahead_cpu):.0f} ms (median)\n")
+        print("| path | wall ms / frame, median | mean | p90 |\n|---|---|---|---|")
+        for k, label in (("alone", "one worker"), ("ahead", "two workers, the next reference matched ahead")):
+            print(f"| {label} | {np.median(wall[k]):.0f} | {np.mean(wall[k]):.0f} | {np.percentile(wall[k], 90):.0f} |")
     ok = med["fast"] <= TARGET_MS
     print(f"\n{'✓' if ok else '✗'} CPU per frame ≤ {TARGET_MS:.0f} ms (fast path, median): {med['fast']:.0f} ms "
           f"({med['fast'] / med['sift']:.2f}× one SIFT extraction; the target was set at ~1.7×); fast ÷ slow "
           f"{med['fast'] / med['slow']:.2f}")
-    return 0 if same == n else 1
+    return 0 if same == n and (ahead_rows is None or ahead_rows[1] == n) else 1
+
+
+def _ahead(conf: Any, jobs: list, rounds: int, iou: float, use_method: bool) -> tuple[dict, int, int, list]:
+    """The comparisons of each frame in a worker process, alone and with the next reference matched ahead on a
+    second one (as the service does when a worker is idle): wall ms per frame, identical reports, uses."""
+    import msgspec
+    import numpy as np
+
+    from detector.compare import Spares, against_references
+    from detector.pool import start_pool
+    from fleet import images
+
+    pool = start_pool(conf, 2, "bench-worker")
+    spares = Spares(pool)
+    wall: dict[str, list[float]] = {"alone": [np.inf] * len(jobs), "ahead": [np.inf] * len(jobs)}
+    same = used = 0
+    ahead_cpu: list[float] = []
+    try:
+        own = pool[0]
+        for _ in range(max(1, rounds)):
+            for i, (img, reply) in enumerate(jobs):
+                qf = own.extract(img)
+                reps = {}
+                for k in ("alone", "ahead"):
+                    spares.working(own, True)
+                    t0 = time.perf_counter()
+                    rep, _, _, _, _ = against_references(
+                        own, img, qf, reply, reply.delta, lambda kf: images.decode(kf.jpeg, "jpeg"), iou,
+                        use_method=use_method,
+                        ahead=(lambda rf, q: spares.match_ahead(own, rf, q)) if k == "ahead" else None)
+                    wall[k][i] = min(wall[k][i], (time.perf_counter() - t0) * 1e3)
+                    spares.working(own, False)
+                    reps[k] = rep
+                t = reps["ahead"].timings_ms
+                used += t.get("ahead_used", 0.0) > 0
+                if "ahead_cpu_ms" in t:
+                    ahead_cpu.append(t["ahead_cpu_ms"])
+                same += (msgspec.structs.replace(reps["alone"], timings_ms={})
+                         == msgspec.structs.replace(reps["ahead"], timings_ms={}))
+    finally:
+        spares.close()
+        for w in pool:
+            w.close()
+    return wall, same, used, ahead_cpu or [float("nan")]
 
 
 if __name__ == "__main__":

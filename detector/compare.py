@@ -20,7 +20,9 @@ precision (BENCHMARKS.md). When the second comparison cannot be made at all, the
 (one reference is all there is). The extra comparison runs only for frames with regions, so change-free
 frames cost one comparison; and it stops after matching when no region is one it could refute (in its
 view and its content held: ``NeedsRegions``), the usual case for a real change, because its own regions
-could then change nothing.
+could then change nothing. Matching is most of what is left of it, and needs only the features: while the
+frame is compared with its best reference, an idle worker matches it with the next one (``Spares``), and
+the confirmation starts from those matches — the same report, a matching sooner.
 
 **A reference that cannot be compared** (its keyframe unreadable, blurred, with too few matches or too little
 overlap) gives way to the next candidate by pose, and the first that compares is the frame's reference
@@ -45,12 +47,13 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any, Protocol
 
 import msgspec
 import numpy as np
 
-from detector.features import Backend
+from detector.features import Backend, Matches
 from detector.ownership import Camera, Item
 from detector.poses import PoseBuffer
 from detector.publish import ServiceStats
@@ -228,9 +231,60 @@ def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[NeedsRegions]
     return msgspec.structs.replace(report, unseen=[]), ""
 
 
+class Spares:
+    """The service's comparison workers, and which are idle now: an idle one is lent for one matching ahead.
+
+    The confirmation compares the frame with the next reference after the first comparison, and matching
+    is most of that comparison (LighterGlue, ~90 ms of ~100 when it stops after matching). Both matchings
+    need only the features, so while one worker compares the frame with its best reference, an idle worker
+    matches it with the next one (``match_ahead``); the confirmation then starts from those matches — the
+    same matches (same model, same inputs, one thread each) — and the frame's report comes a matching
+    sooner. Only workers that are idle right now are lent, so a detector that has frames waiting never
+    does it; a frame that needs no confirmation has spent that matching on a core that had nothing to do
+    (it counts in the frame's ``cpu_ms``). Its owner taking a frame meanwhile waits for the one call."""
+
+    def __init__(self, pipelines: Sequence[Any]) -> None:
+        """``pipelines``: each with a ``match(ref, query)`` that may be called from another thread than its
+        worker's (``detector.pool.WorkerPipeline``: calls take turns)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._busy = {id(p): 0 for p in pipelines}
+        self._pipes = list(pipelines)
+        self._lock = threading.Lock()
+        self._threads = ThreadPoolExecutor(max(1, len(self._pipes) - 1), thread_name_prefix="match-ahead")
+
+    def working(self, pipeline: PipelineLike, busy: bool) -> None:
+        """Its worker thread took a frame (True) or finished one (False)."""
+        with self._lock:
+            self._busy[id(pipeline)] += 1 if busy else -1
+
+    def match_ahead(self, own: PipelineLike, ref: Features, query: Features) -> Future | None:
+        """``ref`` matched with ``query`` on an idle worker other than ``own``: a future of (matches, CPU ms),
+        or None when every other worker is busy."""
+        with self._lock:
+            spare = next((p for p in self._pipes if p is not own and self._busy[id(p)] == 0), None)
+            if spare is None:
+                return None
+            self._busy[id(spare)] += 1
+
+        def run() -> tuple[Matches, float]:
+            try:
+                c0 = _cpu_ms(spare)
+                m = spare.match(ref, query)
+                return m, _cpu_ms(spare) - c0
+            finally:
+                self.working(spare, False)
+
+        return self._threads.submit(run)
+
+    def close(self) -> None:
+        self._threads.shutdown(wait=True)
+
+
 def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, reply: messages.ReferenceReply,
                        delta: float, decode: Callable[[messages.Keyframe], np.ndarray | None],
-                       confirm_iou: float | None, use_method: bool = True, use_dense: bool = True
+                       confirm_iou: float | None, use_method: bool = True, use_dense: bool = True,
+                       ahead: Callable[[Features, Features], Future | None] | None = None
                        ) -> tuple[Report, str, float, float, int]:
     """One frame against the store's candidates, as the service compares it: the best candidate, then the
     multi-reference confirmation (``confirm``) against the next ones when it found regions (or unseen changes).
@@ -239,28 +293,49 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
     overlap) is not the last word: the next ones by pose are tried in turn, and the first that compares is the
     frame's reference; when none does, the best candidate's reason is reported. ``decode(keyframe)``: its image
     (None: unreadable); ``confirm_iou`` None: no confirmation; ``use_method``: compare by the camera's
-    calibrated method (``ReferenceReply.method``); ``use_dense``: use the store's dense maps. Returns the
+    calibrated method (``ReferenceReply.method``); ``use_dense``: use the store's dense maps; ``ahead(ref, query)``:
+    matches the next candidate with the query elsewhere while the best one is compared (``Spares.match_ahead``;
+    None, or a call returning None: it is matched when compared) — the report's ``timings_ms`` then say what it
+    cost (``ahead_cpu_ms``, counted in the frame's CPU) and whether a comparison used it (``ahead_used``). Returns the
     report, the confirming reference ("" when none), the ms spent on the comparison (with the candidates that
     could not be compared) and on the confirmation, and the index of the candidate compared (0 when none
     could be). ``benchmarks/bench_frame_cost.py`` times this same call."""
     backend = pipeline.backend.name
+    cands = reply.candidates
+
+    def stored(kf: messages.Keyframe) -> Features | None:
+        return kf.features if kf.features is not None and kf.features.backend == backend else None
+
+    early: Future | None = None  # the next candidate's matches, computed on an idle worker meanwhile
+    used_early = False
+    if ahead is not None and confirm_iou is not None and len(cands) > 1:
+        f1 = stored(cands[1])
+        if f1 is not None and tuple(f1.image_size) == tuple(qf.image_size):
+            early = ahead(f1, qf)
 
     def compare(kf: messages.Keyframe, needed: NeedsRegions | None = None) -> Second:
+        nonlocal used_early
         ref = decode(kf)
         if ref is None:
             return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
-        rf = kf.features if kf.features is not None and kf.features.backend == backend else pipeline.extract(ref)
+        rf = stored(kf)
+        rf = pipeline.extract(ref) if rf is None else rf
         kw: dict[str, Any] = {"ref_dense": kf.dense} if use_dense and kf.dense is not None else {}  # saves a pass
         if use_method and reply.method:  # calibrated on the clean run (detector.calibrate.check_method)
             kw["method"] = reply.method
         if needed is not None:
             kw["regions_needed"] = needed
+        if early is not None and kf is cands[1]:
+            try:
+                kw["matches"], used_early = early.result()[0], True
+            except Exception as e:  # noqa: BLE001 - the spare failed: this worker matches itself
+                log.warning("matching ahead failed (%s: %s); matched here", type(e).__name__, e)
         rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps, **kw)
         return rep, getattr(trace, "query_matched", None)
 
     t0 = time.perf_counter()
     report, used = first_that_compares(compare(reply.candidates[0])[0],
-                                       (lambda kf=kf: compare(kf)[0] for kf in reply.candidates[1:]))
+                                       (lambda kf=kf: compare(kf)[0] for kf in cands[1:]))
     if used:
         log.debug("reference %s could not be compared; %s was", reply.candidates[0].keyframe_id,
                   reply.candidates[used].keyframe_id)
@@ -272,7 +347,15 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
                                        confirm_iou, qf.keypoints)
     elif report.unseen:  # untold: a published report carries anomalies only
         report = msgspec.structs.replace(report, unseen=[])
-    return report, confirmed_by, t_compare, (time.perf_counter() - t0) * 1e3 - t_compare, used
+    t_confirm = (time.perf_counter() - t0) * 1e3 - t_compare
+    if early is not None:  # what it cost, used or not (it started before the first comparison: done by now)
+        try:
+            ahead_cpu = early.result()[1]
+        except Exception:  # noqa: BLE001 - logged where it was to be used; a failed call cost what it cost
+            ahead_cpu = 0.0
+        report = msgspec.structs.replace(report, timings_ms={**report.timings_ms, "ahead_cpu_ms": ahead_cpu,
+                                                             "ahead_used": float(used_early)})
+    return report, confirmed_by, t_compare, t_confirm, used
 
 
 def _cpu_ms(pipeline: Any) -> float:
@@ -335,6 +418,7 @@ class FrameComparison:
         self.stop_event = stop_event
         self._ref_images: OrderedDict[str, np.ndarray] = OrderedDict()
         self._ref_lock = threading.Lock()
+        self.spares: Spares | None = None  # idle workers that match the next reference ahead (the service's)
 
     def _camera_pose(self, cam: Camera, stamp: float, wait: bool = True) -> tuple[Pose | None, str]:
         return self.poses.camera_pose(cam.robot_id, stamp, cam.conf.extrinsics, wait=wait,
@@ -435,17 +519,20 @@ class FrameComparison:
             return fail(why, camera_pose=pose)
         self.stats.set_delta(frame.robot_id, frame.camera, delta)
 
+        spares = self.spares
         report, confirmed_by, t_compare, t_confirm, used = against_references(
             pipeline, img, qf, reply, delta, self._reference_image,
             float(self.sc["confirm_iou"]) if self.sc["confirm"] else None,
-            use_method=self.conf.detector.method == "store")
+            use_method=self.conf.detector.method == "store",
+            ahead=None if spares is None else (lambda rf, q: spares.match_ahead(pipeline, rf, q)))
         best = reply.candidates[used]  # the reference the frame was compared with
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync
         # cpu_ms: CPU time of the vision work (the worker process's, or this thread's in process)
         timings.update(store_wait_ms=t_store, service_extract_ms=t_extract, compare_ms=t_compare,
                        confirm_ms=t_confirm, pipeline_ms=t_extract + t_compare + t_confirm,
-                       service_ms=(time.perf_counter() - t0) * 1e3, cpu_ms=_cpu_ms(pipeline) - cpu0)
+                       service_ms=(time.perf_counter() - t0) * 1e3,
+                       cpu_ms=_cpu_ms(pipeline) - cpu0 + timings.get("ahead_cpu_ms", 0.0))
         report = msgspec.structs.replace(report, timings_ms=timings)
         has_regions = report.status == "ok" and bool(report.regions)
         query_jpeg = b""

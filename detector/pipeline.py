@@ -263,8 +263,14 @@ class Pipeline:
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                        query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
                        ref_dense: DenseFeatures | None = None, method: str | None = None,
-                       regions_needed: RegionsNeeded | None = None) -> tuple[Report, Trace]:
-        """``compare`` plus the intermediate results (for the panel)."""
+                       regions_needed: RegionsNeeded | None = None, matches: Matches | None = None
+                       ) -> tuple[Report, Trace]:
+        """``compare`` plus the intermediate results (for the panel).
+
+        ``matches``: ``backend.match(ref_feats, query_feats)`` computed elsewhere — another worker process with
+        the same model matched this pair while this one compared the first reference (``detector.compare``,
+        matching ahead) — used instead of matching again (the same matches: same model, same inputs). Ignored
+        when the reference's features must be rescaled to the query's size first (they would match otherwise)."""
         c = self.conf
         if method not in (None, "", "homography", "parallax"):
             raise ConfigError(f"pipeline: method override must be 'homography', 'parallax' or empty, got {method!r}")
@@ -301,10 +307,13 @@ class Pipeline:
             t = time.perf_counter()
             if ref_feats is None:
                 ref_feats = self.backend.extract(ref)
+                matches = None  # given matches are of given features
             elif tuple(ref_feats.image_size) != (qw, qh):
                 ref_feats = _rescaled(ref_feats, (qw, qh))
+                matches = None
             if query_feats is None:
                 query_feats = self.backend.extract(query)
+                matches = None
             elif tuple(query_feats.image_size) != (qw, qh):
                 return cannot_compare(f"query features are for a {query_feats.image_size} image, the query is "
                                       f"{qw}×{qh}", **fields), trace
@@ -321,7 +330,7 @@ class Pipeline:
                     "blurred or textureless frame", timings_ms=timings, **fields), trace
         t = time.perf_counter()
         try:
-            all_matches = self.backend.match(ref_feats, query_feats)
+            all_matches = self.backend.match(ref_feats, query_feats) if matches is None else matches
             matches = all_matches.above(d)
         except FeatureError as e:
             return cannot_compare(f"matching failed: {e}", timings_ms=timings, **fields), trace

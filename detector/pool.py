@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 _SPAWN = mp.get_context("spawn")  # a Zenoh session must never be forked (NOTES.md); workers open none anyway
-_OPS = frozenset({"extract", "compare", "compare_traced"})
+_OPS = frozenset({"extract", "match", "compare", "compare_traced"})
 
 
 class WorkerError(RuntimeError):
@@ -121,7 +121,7 @@ def _serve(conn: Any, conf: FleetConfig, threads: int) -> None:
         try:
             if op not in _OPS:
                 raise ValueError(f"unknown worker operation {op!r}")
-            kind, value = "ok", getattr(pipe, op)(*args)
+            kind, value = "ok", getattr(pipe.backend if op == "match" else pipe, op)(*args)
             if op == "compare_traced":  # the trace's keypoint status travels, not its full-size images
                 value = (value[0], LightTrace(value[1].query_kp, value[1].query_matched))
         except Exception as e:  # noqa: BLE001 - one bad frame must never stop the worker
@@ -134,8 +134,9 @@ def _serve(conn: Any, conf: FleetConfig, threads: int) -> None:
 
 
 class WorkerPipeline:
-    """A ``PipelineLike`` whose work runs in a child process (see the module docstring); one caller thread
-    at a time (the service gives each worker thread its own)."""
+    """A ``PipelineLike`` whose work runs in a child process (see the module docstring). Calls from several
+    threads take turns (the service gives each worker thread its own, and lends an idle one for a matching
+    ahead: ``detector.compare.Spares``); ``cpu_ms`` counts the calling thread's calls only."""
 
     def __init__(self, conf: FleetConfig, name: str = "worker", threads: int = 1, start: bool = True,
                  start_timeout_s: float = 600.0) -> None:
@@ -146,6 +147,7 @@ class WorkerPipeline:
         self.backend: Backend | None = None
         self.wants_dense = False  # the worker's pipeline uses dense maps (the store then sends the references')
         self.cpu_total_ms = 0.0  # CPU time of the worker process spent in calls (its one thread)
+        self._cpu = threading.local()  # … per calling thread: a frame's cost excludes another thread's calls
         self.restarts = 0
         if start:
             self.begin()
@@ -221,12 +223,17 @@ class WorkerPipeline:
                 raise WorkerError(f"{self.name} died during {op} (exit code {code}); it restarts for the next "
                                   "frame") from e
             self.cpu_total_ms += cpu_ms
+            self._cpu.ms = getattr(self._cpu, "ms", 0.0) + cpu_ms
         if kind == "err":
             raise value
         return value
 
     def extract(self, image: Any) -> Features:
         return self._call("extract", image)
+
+    def match(self, ref: Features, query: Features) -> Matches:
+        """The worker backend's ``match`` (the matching ahead of a confirmation runs on an idle worker)."""
+        return self._call("match", ref, query)
 
     def compare(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                 query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
@@ -238,15 +245,16 @@ class WorkerPipeline:
     def compare_traced(self, ref_image: Any, query_image: Any, ref_feats: Features | None = None,
                        query_feats: Features | None = None, delta: float | None = None, eps: float | None = None,
                        ref_dense: DenseFeatures | None = None, method: str | None = None,
-                       regions_needed: Any = None) -> tuple[Report, LightTrace]:
+                       regions_needed: Any = None, matches: Matches | None = None) -> tuple[Report, LightTrace]:
         """``Pipeline.compare_traced`` in the worker; the trace comes back as a ``LightTrace``.
         ``regions_needed`` travels pickled (``detector.compare.NeedsRegions`` is a plain object)."""
         return self._call("compare_traced", ref_image, query_image, ref_feats, query_feats, delta, eps, ref_dense,
-                          method, regions_needed)
+                          method, regions_needed, matches)
 
     def cpu_ms(self) -> float:
-        """CPU ms the worker process has spent in calls so far (differences give one frame's cost)."""
-        return self.cpu_total_ms
+        """CPU ms the worker process has spent in this thread's calls so far (differences give one frame's
+        cost; ``cpu_total_ms``: all threads')."""
+        return getattr(self._cpu, "ms", 0.0)
 
 
 def start_pool(conf: FleetConfig, n: int, prefix: str = "worker") -> list[WorkerPipeline]:

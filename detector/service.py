@@ -16,7 +16,9 @@ the worker threads, and the order of start and stop.
 **Both cores.** With the default pipeline and ``[detector] workers = "auto"``, each worker thread hands
 its frames' vision work to a comparison process of its own, one per usable core with one torch thread
 (``detector.pool``): one detector process per host uses every core, and the reports are those of the
-in-process pipeline. ``workers = 1`` keeps the work in this process.
+in-process pipeline. ``workers = 1`` keeps the work in this process. A worker that is idle matches the
+next reference of another worker's frame meanwhile (``match_ahead``, ``detector.compare.Spares``), so the
+confirmation of that frame needs no matching of its own.
 
 **Overload.** Each camera has a 1-slot mailbox: a new frame replaces an unprocessed one (newest wins),
 the replaced frame is counted in ``drops``; memory is bounded by cameras × (1 + ``backlog_s`` × rate)
@@ -72,6 +74,9 @@ default_conf: dict[str, Any] = {
     "store_wait_s": 60.0,  # at start, wait this long for the store before processing frames
     "confirm": True,  # multi-reference confirmation of regions (see detector.compare)
     "confirm_iou": 0.1,
+    # the next reference matched ahead on an idle worker process (detector.compare.Spares); None = fleet.toml's
+    # [detector] match_ahead
+    "match_ahead": None,
     "stats_period_s": 2.0,
     # scale-out: a gained robot is served after this grace period — or after twice the slowest recent
     # frame of this detector, if longer (the previous owner may still be finishing one)
@@ -217,6 +222,9 @@ class DetectorService:
                 return
             cam, item = nxt
             t0 = time.perf_counter()
+            spares = comparison.spares
+            if spares is not None:
+                spares.working(pipeline, True)
             try:
                 rep = comparison.process(cam, item, pipeline)
             except Exception as e:  # noqa: BLE001 - one bad frame must never stop the service
@@ -224,6 +232,9 @@ class DetectorService:
                 reason = f"pipeline failed: {type(e).__name__}: {e}"
                 self.counters.note(cam.robot_id, reason)
                 rep = comparison.failed(item, reason)
+            finally:
+                if spares is not None:
+                    spares.working(pipeline, False)
             try:
                 publisher.report(rep, item.start_ns)
                 self.ownership.mark_reported(rep.robot_id, rep.camera, rep.seq, rep.stamp)
@@ -254,6 +265,11 @@ class DetectorService:
                                                        self.counters, self.camera_delta, stop_event)
         publisher = self.publisher = ReportPublisher(session, site, self.id, self.counters)
         pipelines = self._pipelines()
+        ahead = self.conf.detector.match_ahead if self.sc["match_ahead"] is None else bool(self.sc["match_ahead"])
+        if ahead and self.processes and len(pipelines) > 1:
+            from detector.compare import Spares
+
+            comparison.spares = Spares(pipelines)
         subs = []
         for rid in self.candidates:
             subs.append(session.declare_subscriber(keys.pose(site, rid), self.on_pose))
@@ -295,6 +311,8 @@ class DetectorService:
             self.poses.wake()
             for w in workers:
                 w.join(30.0)
+            if comparison.spares is not None:
+                comparison.spares.close()  # a matching ahead still in flight ends before its worker closes
             for p in pipelines:
                 close = getattr(p, "close", None)
                 if close is not None:

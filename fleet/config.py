@@ -102,6 +102,10 @@ class DetectorConf(msgspec.Struct, forbid_unknown_fields=True):
     # comparison workers of one detector service: "auto" = one process per usable core (one torch thread
     # each); 1 = in the service's own process with the backend's threads (detector.pool)
     workers: Literal["auto"] | int = "auto"
+    # while a worker compares a frame with its best reference, an idle one matches it with the next reference,
+    # which the confirmation then needs no matching for: reports sooner at the same results, for matchings on
+    # idle cores (detector.compare.Spares); false on a host whose idle cores other work needs
+    match_ahead: bool = True
 
 
 class MonitorConf(msgspec.Struct, forbid_unknown_fields=True):

@@ -11,12 +11,13 @@ Conventions (written once, imported everywhere):
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import msgspec
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 
 class Pose(msgspec.Struct, frozen=True):
@@ -81,22 +82,25 @@ def interpolate(poses: Sequence[StampedPose], stamp: float, max_gap: float = 1.0
     Returns ``None`` when ``stamp`` lies outside the buffer or the bracketing poses are more than
     ``max_gap`` seconds apart (no honest interpolation is possible then).
     """
-    if not poses:
+    if not poses or stamp < poses[0].stamp or stamp > poses[-1].stamp:
         return None
-    stamps = np.fromiter((p.stamp for p in poses), dtype=np.float64, count=len(poses))
-    if stamp < stamps[0] or stamp > stamps[-1]:
-        return None
-    i = int(np.searchsorted(stamps, stamp))
-    if stamps[min(i, len(stamps) - 1)] == stamp:
-        return poses[min(i, len(stamps) - 1)].pose
+    i = bisect.bisect_left(poses, stamp, key=_stamp)  # O(log n): buffers hold thousands of poses
+    if poses[i].stamp == stamp:
+        return poses[i].pose
     a, b = poses[i - 1], poses[i]
     if b.stamp - a.stamp > max_gap:
         return None
     s = (stamp - a.stamp) / (b.stamp - a.stamp)
     pos = (1.0 - s) * a.pose.t + s * b.pose.t
-    rots = Rotation.from_quat([a.pose.orientation, b.pose.orientation])
-    rot = Slerp([0.0, 1.0], rots)([s])[0]
+    # scipy's Slerp between two rotations, written out: the same operations (bit for bit), a third of the
+    # time without building a Slerp per call
+    ra = a.pose.rotation
+    rot = ra * Rotation.from_rotvec((ra.inv() * b.pose.rotation).as_rotvec() * s)
     return Pose.from_rt(rot, pos)
+
+
+def _stamp(p: StampedPose) -> float:
+    return p.stamp
 
 
 class TumFormatError(ValueError):

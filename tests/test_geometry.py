@@ -92,3 +92,22 @@ def test_box_iou_is_one_function_for_one_pair_and_for_matrices():
     m = box_iou([(0, 0, 10, 10), (5, 0, 15, 10)], [(0, 0, 10, 10), (0, 0, 20, 10), (40, 40, 50, 50)])
     assert m.shape == (2, 3)
     np.testing.assert_allclose(m, [[1.0, 0.5, 0.0], [50 / 150, 0.5, 0.0]])
+
+
+def test_interpolation_is_scipys_slerp_bit_for_bit():
+    """``interpolate`` writes scipy's two-rotation Slerp out (cheaper per call): the same poses to the bit."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from fleet.geometry import Pose, StampedPose, interpolate
+
+    rng = np.random.default_rng(3)
+    rots = Rotation.random(50, random_state=4)
+    poses = [StampedPose(0.1 * i, Pose(tuple(rng.normal(size=3)), tuple(rots[i].as_quat()))) for i in range(50)]
+    for t in rng.uniform(0.0, 4.9, 200):
+        i = int(t // 0.1)
+        a, b = poses[i], poses[i + 1]
+        s = (t - a.stamp) / (b.stamp - a.stamp)
+        rot = Slerp([0.0, 1.0], Rotation.from_quat([a.pose.orientation, b.pose.orientation]))([s])[0]
+        assert interpolate(poses, float(t)) == Pose.from_rt(rot, (1.0 - s) * a.pose.t + s * b.pose.t)
+    assert interpolate(poses, 0.0) == poses[0].pose and interpolate(poses, 4.9) == poses[49].pose
+    assert interpolate(poses, -0.01) is None and interpolate(poses, 4.91) is None

@@ -119,3 +119,36 @@ def test_worker_compare_traced_returns_the_keypoint_status(orb_conf, worker):
     assert _same(rep, rep_l)
     assert np.array_equal(trace.query_kp, trace_l.query_kp)
     assert np.array_equal(trace.query_matched, trace_l.query_matched)
+
+
+def test_a_comparison_from_matches_made_by_another_worker_is_the_same_comparison(orb_conf, worker):
+    """Matching ahead (``detector.compare.Spares``): a worker's ``match`` gives the in-process backend's
+    matches, and a comparison given them reports what it reports when it matches itself; matches given with
+    features it must extract itself are not used. The worker's CPU count is per calling thread."""
+    import threading
+
+    from detector.factory import build_pipeline
+
+    local = build_pipeline(orb_conf, threads=1)
+    p = make_pair("added", size=(320, 240), seed=7)
+    rf, qf = local.extract(p.ref), local.extract(p.query)
+    m_remote, m_local = worker.match(rf, qf), local.backend.match(rf, qf)
+    assert len(m_local) > 20
+    for f in ("ref", "query", "confidence"):
+        assert np.array_equal(getattr(m_remote, f), getattr(m_local, f))
+    plain, trace = local.compare_traced(p.ref, p.query, rf, qf, 0.2)
+    given, trace_given = local.compare_traced(p.ref, p.query, rf, qf, 0.2, matches=m_remote)
+    assert plain.status == "ok" and plain.regions and _same(given, plain)
+    assert np.array_equal(trace.query_matched, trace_given.query_matched)
+    remote, _ = worker.compare_traced(p.ref, p.query, rf, qf, 0.2, matches=m_remote)
+    assert _same(remote, plain)
+    wrong = m_local.above(0.99)  # other matches are used as given…
+    assert not _same(local.compare_traced(p.ref, p.query, rf, qf, 0.2, matches=wrong)[0], plain)
+    # …but not with features extracted here (they are of the given features): matched anew
+    assert _same(local.compare_traced(p.ref, p.query, None, qf, 0.2, matches=wrong)[0], plain)
+    mine = worker.cpu_ms()
+    other = []
+    t = threading.Thread(target=lambda: (worker.match(rf, qf), other.append(worker.cpu_ms())))
+    t.start()
+    t.join(60)
+    assert other and other[0] > 0 and worker.cpu_ms() == mine

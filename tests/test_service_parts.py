@@ -288,3 +288,101 @@ def test_problems_are_counted_every_time_and_logged_rarely(caplog):
     msg = stats.message("r1")
     assert (msg.errors, msg.reports, msg.deltas) == (150, 1, {"front": 0.3})
     assert np.isclose(msg.latency_ms_p50, 12.0)
+
+
+def _stub_features(size=(4, 4), backend="stub"):
+    from fleet.features import Features
+
+    return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 8), np.float32), size,
+                    backend)
+
+
+def test_the_next_reference_matched_ahead_is_what_the_confirmation_compares_from():
+    """The service's call with ``ahead`` (an idle worker matches the next candidate meanwhile): the
+    confirmation's comparison starts from those matches instead of matching again, the report is the one
+    without it, and what the matching cost is in the report whether it was used or not."""
+    from concurrent.futures import Future
+
+    from detector.compare import against_references
+    from fleet import messages
+    from fleet.geometry import Pose
+    from fleet.report import Report
+
+    given = {}
+
+    class Stub:
+        backend = type("B", (), {"name": "stub"})()
+
+        def extract(self, _image):
+            raise AssertionError("the store's features are used")
+
+        def compare_traced(self, ref, *_a, matches=None, **_k):
+            given[int(ref[0, 0, 0])] = matches
+            return Report(status="ok", regions=[region((0, 0, 40, 40))] if first_has_regions or ref[0, 0, 0] else
+                          []), None
+
+    kfs = [messages.Keyframe(k, "front", 0.0, Pose(), 0.0, 0.0, b"", _stub_features()) for k in ("best", "next")]
+    imgs = {"best": np.zeros((4, 4, 3), np.uint8), "next": np.ones((4, 4, 3), np.uint8)}
+    asked = []
+
+    def ahead(rf, qf):
+        asked.append(rf)
+        f = Future()
+        f.set_result(("the next one's matches", 12.5))
+        return f
+
+    def run(with_ahead):
+        given.clear()
+        return against_references(Stub(), np.zeros((4, 4, 3), np.uint8), _stub_features(), messages.ReferenceReply(kfs),
+                                  0.5, lambda kf: imgs[kf.keyframe_id], 0.1, ahead=ahead if with_ahead else None)
+
+    first_has_regions = True
+    plain, by_plain, *_ = run(False)
+    assert given == {0: None, 1: None}
+    report, by, *_ = run(True)
+    assert asked == [kfs[1].features] and given == {0: None, 1: "the next one's matches"}
+    assert by == by_plain == "next" and report.regions == plain.regions
+    assert report.timings_ms["ahead_used"] == 1.0 and report.timings_ms["ahead_cpu_ms"] == 12.5
+    first_has_regions = False  # nothing to confirm: the matching ahead went unused, and its cost is told
+    report, by, *_ = run(True)
+    assert by == "" and given == {0: None} and report.timings_ms["ahead_used"] == 0.0
+    assert report.timings_ms["ahead_cpu_ms"] == 12.5
+    asked.clear()  # the next candidate's features are another backend's: nothing to match ahead
+    kfs[1] = messages.Keyframe("next", "front", 0.0, Pose(), 0.0, 0.0, b"", _stub_features(backend="orb"))
+    report, *_ = run(True)
+    assert asked == [] and "ahead_used" not in report.timings_ms
+
+
+def test_only_an_idle_worker_other_than_the_frames_own_is_lent_for_a_matching_ahead():
+    from detector.compare import Spares
+
+    release = threading.Event()
+
+    class Worker:
+        def __init__(self, name):
+            self.name = name
+
+        def match(self, ref, query):
+            release.wait(5)
+            return f"{self.name}: {ref} × {query}"
+
+    a, b, c = Worker("a"), Worker("b"), Worker("c")
+    spares = Spares([a, b, c])
+    try:
+        spares.working(a, True)
+        spares.working(b, True)
+        first = spares.match_ahead(a, "r", "q")  # b is busy with a frame of its own: c is lent
+        assert first is not None
+        assert spares.match_ahead(b, "r", "q") is None  # a busy, c lent: none left
+        release.set()
+        assert first.result(5)[0] == "c: r × q"
+        time.sleep(0.05)
+        again = spares.match_ahead(b, "r2", "q2")  # c given back after its call
+        assert again is not None and again.result(5)[0] == "c: r2 × q2"
+        spares.working(a, False)
+        time.sleep(0.05)
+        spares.working(c, True)
+        assert spares.match_ahead(b, "r3", "q3").result(5)[0] == "a: r3 × q3"  # never the frame's own (b)
+    finally:
+        release.set()
+        spares.close()
