@@ -308,13 +308,14 @@ def test_the_next_reference_matched_ahead_is_what_the_confirmation_compares_from
     from fleet.geometry import Pose
     from fleet.report import Report
 
-    given = {}
+    given, extracted = {}, []
 
     class Stub:
         backend = type("B", (), {"name": "stub"})()
 
         def extract(self, _image):
-            raise AssertionError("the store's features are used")
+            extracted.append(_image)
+            return _stub_features()
 
         def compare_traced(self, ref, *_a, matches=None, **_k):
             given[int(ref[0, 0, 0])] = matches
@@ -347,10 +348,26 @@ def test_the_next_reference_matched_ahead_is_what_the_confirmation_compares_from
     report, by, *_ = run(True)
     assert by == "" and given == {0: None} and report.timings_ms["ahead_used"] == 0.0
     assert report.timings_ms["ahead_cpu_ms"] == 12.5
+    first_has_regions = True  # the idle worker died during its matching: this one matches, same report
+
+    def failing(rf, qf):
+        from detector.pool import WorkerError
+
+        f = Future()
+        f.set_exception(WorkerError("worker1 died during match (exit code -9)"))
+        return f
+
+    given.clear()
+    report, by, *_ = against_references(Stub(), np.zeros((4, 4, 3), np.uint8), _stub_features(),
+                                        messages.ReferenceReply(kfs), 0.5, lambda kf: imgs[kf.keyframe_id], 0.1,
+                                        ahead=failing)
+    assert given == {0: None, 1: None} and by == "next" and report.regions == plain.regions
+    assert report.timings_ms["ahead_used"] == 0.0 and report.timings_ms["ahead_cpu_ms"] == 0.0
+    assert extracted == []  # the store's features every time
     asked.clear()  # the next candidate's features are another backend's: nothing to match ahead
     kfs[1] = messages.Keyframe("next", "front", 0.0, Pose(), 0.0, 0.0, b"", _stub_features(backend="orb"))
     report, *_ = run(True)
-    assert asked == [] and "ahead_used" not in report.timings_ms
+    assert asked == [] and "ahead_used" not in report.timings_ms and len(extracted) == 1
 
 
 def test_only_an_idle_worker_other_than_the_frames_own_is_lent_for_a_matching_ahead():
