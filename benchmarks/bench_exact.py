@@ -1,4 +1,4 @@
-"""Output-preserving rewrites of five hot spots, each against what it replaced (a benchmark, not a test).
+"""Output-preserving rewrites of six hot spots, each against what it replaced (a benchmark, not a test).
 
     python benchmarks/bench_exact.py ../shared/data/obchange_livingarea [--frames 12] [--rounds 5]
 
@@ -16,7 +16,10 @@ it records the inputs of the rewritten steps and times both versions on them (CP
   comparison (``CellEvidence``); identical = the same offsets and the same evidence in every cell read;
 - XFeat's non-maximum suppression of its keypoint heatmap, every image the comparisons extract: kornia's
   ``XFeat._nms`` (``nms2d``: 24 shifted comparisons) against one OpenCV dilation and a strictness check at
-  the candidates (``detector.learned.strict_maxima``).
+  the candidates (``detector.learned.strict_maxima``);
+- the photometric change map (``detector.evidence.change_map``), every call of the comparisons: each shifted
+  reference copied by ``np.roll`` and its arithmetic in new arrays (``change_map_before`` below, the code
+  until 2026-12-17 afternoon), against views into the wrap-padded reference and the arithmetic in place.
 
 Each line says whether the two versions gave identical results on every recorded input (bit for bit).
 """
@@ -71,6 +74,54 @@ def register_whole(rf: Any, qf: Any, static: Any, hmat: np.ndarray, q_dense: Any
     return offsets, np.where(valid, evidence, np.float32(0.0))
 
 
+def change_map_before(query: np.ndarray, ref_warped: np.ndarray, valid: np.ndarray, p: dict[str, Any],
+                      search: int | None = None, ref_corrected: np.ndarray | None = None) -> np.ndarray:
+    """``detector.evidence.change_map`` as it was: every shift a fresh ``np.roll`` copy, new arrays throughout."""
+    import cv2
+
+    from detector.evidence import chromaticity, colour_corrected
+
+    k = (p["window"], p["window"])
+    c2 = float(p["noise"]) ** 2
+
+    def box(a: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(a, -1, k, borderType=cv2.BORDER_REFLECT)
+
+    gq = cv2.cvtColor(query, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    gr_all = cv2.cvtColor(ref_warped, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    mq = box(gq)
+    vq = np.maximum(box(gq * gq) - mq * mq, 0) + c2
+    use_colour = float(p["chroma"]) > 0 and valid.sum() > 100
+    if use_colour:
+        cq, tq = chromaticity(query)
+        if ref_corrected is None:
+            ref_corrected = colour_corrected(ref_warped, query, valid)
+        cr_all, tr_all = chromaticity(ref_corrected)
+        bright = (tq > p["min_brightness"]) & (tr_all > p["min_brightness"]) & valid
+        cq = box(cq)
+    best = None
+    s = int(p["search"] if search is None else search)
+    for dy in range(-s, s + 1):
+        for dx in range(-s, s + 1):
+            def shift(a: np.ndarray, dy: int = dy, dx: int = dx) -> np.ndarray:
+                return np.roll(a, (dy, dx), axis=(0, 1)) if (dx or dy) else a
+
+            gr = shift(gr_all)
+            mr = box(gr)
+            vr = np.maximum(box(gr * gr) - mr * mr, 0) + c2
+            cov = box(gq * gr) - mq * mr + c2
+            ch = 1.0 - cov / np.sqrt(vq * vr)
+            if use_colour:
+                d = cq - box(shift(cr_all))
+                dc = np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2) / float(p["chroma"])
+                dc[~(bright & shift(bright))] = 0.0
+                ch = np.maximum(ch, dc)
+            best = ch if best is None else np.minimum(best, ch)
+    ch = np.clip(best, 0.0, 1.0)
+    ch[~valid] = 0.0
+    return ch
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
@@ -83,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     from kornia.feature import XFeat
     from skimage.morphology import h_maxima as sk_h_maxima
 
+    import detector.evidence as evidence
+    import detector.homography as homography
     import detector.learned as learned
     import detector.regions as regions
     import detector.registration as registration
@@ -113,6 +166,14 @@ def main(argv: list[str] | None = None) -> int:
         samples.append(out[0, :, 0].numpy().copy())
         return out
 
+    ours_change_map = evidence.change_map
+    maps_in: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
+
+    def spy_change_map(*a: Any, **k: Any) -> np.ndarray:
+        maps_in.append((tuple(x.copy() if isinstance(x, np.ndarray) else x for x in a),
+                        {n: v.copy() if isinstance(v, np.ndarray) else v for n, v in k.items()}))
+        return ours_change_map(*a, **k)
+
     def spy_h_maxima(img: np.ndarray, h: int) -> np.ndarray:
         peaks_in.append((img.copy(), h))
         return ours_h_maxima(img, h)
@@ -130,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     F.grid_sample, regions.h_maxima = spy_grid_sample, spy_h_maxima
     registration.register, registration.CellEvidence.__getitem__ = spy_register, spy_getitem
     model._nms = spy_nms
+    evidence.change_map = homography.change_map = spy_change_map
     try:
         for job in jobs:
             query = job.load_query()
@@ -139,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         F.grid_sample, regions.h_maxima = grid_sample, ours_h_maxima
         registration.register, registration.CellEvidence.__getitem__ = ours_register, ours_getitem
         model._nms = learned._xfeat_nms
+        evidence.change_map = homography.change_map = ours_change_map
     samples = [s for s in samples if s.shape[1] > 10_000]  # the registration's, not XFeat's keypoint sampling
 
     def torch_norm(x: np.ndarray) -> np.ndarray:
@@ -174,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
          [r for r in registrations if r[0][4] is not None and r[0][5] is not None], register_before, register_now),
         ("XFeat's non-maximum suppression of the keypoint heatmap (per image)", heatmaps,
          lambda a: XFeat._nms(*a), lambda a: learned._xfeat_nms(*a)),
+        ("the photometric change map, ±search px shifts of the reference (per call)", maps_in,
+         lambda a: change_map_before(*a[0], **a[1]), lambda a: ours_change_map(*a[0], **a[1])),
     ]
     print(f"`python benchmarks/bench_exact.py {args.dataset} --frames {len(jobs)} --rounds {args.rounds}`: "
           f"{len(jobs)} comparisons, one thread, CPU ms (median over inputs of each input's median)\n")

@@ -68,7 +68,9 @@ def change_map(query: np.ndarray, ref_warped: np.ndarray, valid: np.ndarray, p: 
       offset cancel exactly;
     - colour: the difference of chromaticities (``chroma`` = full change), after removing the frame's
       median colour cast; ignored where either pixel is too dark for its colour to mean anything.
-    The minimum over ±``search`` px shifts of the reference forgives misregistration and parallax.
+    The minimum over ±``search`` px shifts of the reference forgives misregistration and parallax (each
+    shift a view into the wrap-padded reference, as ``np.roll`` gives it, and the arithmetic in place: the
+    same values as computing each shifted copy anew, ``benchmarks/bench_exact.py``).
     ``ref_corrected``: the reference after ``colour_corrected`` (computed here when not given).
     """
     k = (p["window"], p["window"])
@@ -89,24 +91,45 @@ def change_map(query: np.ndarray, ref_warped: np.ndarray, valid: np.ndarray, p: 
         cr_all, tr_all = chromaticity(ref_corrected)
         bright = (tq > p["min_brightness"]) & (tr_all > p["min_brightness"]) & valid
         cq = box(cq)
-    best = None
     s = int(p["search"] if search is None else search)
+    h, w = gq.shape
+
+    def wrapped(a: np.ndarray) -> np.ndarray:  # a view of it per shift below is np.roll(a, (dy, dx)), uncopied
+        return np.pad(a, ((s, s), (s, s)) + ((0, 0),) * (a.ndim - 2), mode="wrap")
+
+    gr_wrap = wrapped(gr_all)
+    if use_colour:
+        cr_wrap, bright_wrap = wrapped(cr_all), wrapped(bright)
+    best = None
     for dy in range(-s, s + 1):
         for dx in range(-s, s + 1):
-            def shift(a: np.ndarray, dy: int = dy, dx: int = dx) -> np.ndarray:
-                return np.roll(a, (dy, dx), axis=(0, 1)) if (dx or dy) else a
-
-            gr = shift(gr_all)
+            at = (slice(s - dy, s - dy + h), slice(s - dx, s - dx + w))
+            gr = gr_wrap[at]
             mr = box(gr)
-            vr = np.maximum(box(gr * gr) - mr * mr, 0) + c2
-            cov = box(gq * gr) - mq * mr + c2
-            ch = 1.0 - cov / np.sqrt(vq * vr)
+            vr = box(gr * gr)
+            vr -= mr * mr
+            np.maximum(vr, 0, out=vr)
+            vr += c2
+            ch = box(gq * gr)  # the covariance, then 1 − NCC in place
+            ch -= mq * mr
+            ch += c2
+            vr *= vq
+            np.sqrt(vr, out=vr)
+            np.divide(ch, vr, out=ch)
+            np.subtract(1.0, ch, out=ch)
             if use_colour:
-                d = cq - box(shift(cr_all))
-                dc = np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2) / float(p["chroma"])
-                dc[~(bright & shift(bright))] = 0.0
-                ch = np.maximum(ch, dc)
-            best = ch if best is None else np.minimum(best, ch)
+                d = box(cr_wrap[at])
+                np.subtract(cq, d, out=d)
+                dc = np.square(d[:, :, 0])
+                dc += np.square(d[:, :, 1])
+                np.sqrt(dc, out=dc)
+                dc /= float(p["chroma"])
+                dc[~(bright & bright_wrap[at])] = 0.0
+                np.maximum(ch, dc, out=ch)
+            if best is None:
+                best = ch
+            else:
+                np.minimum(best, ch, out=best)
     ch = np.clip(best, 0.0, 1.0)
     ch[~valid] = 0.0
     return ch
