@@ -88,3 +88,6 @@ def test_worker_processes_report_what_the_single_worker_path_reports(runs, route
     assert not differ, [(s, what(one[s])[:3], what(two[s])[:3]) for s in differ[:3]]
     assert any(one[s].report.status == "ok" for s in common)
     assert all("cpu_ms" in two[s].report.timings_ms for s in common if two[s].report.status == "ok")
+    # one robot: the other worker is idle, so it matched the next reference ahead (the same reports, above)
+    assert any("ahead_cpu_ms" in two[s].report.timings_ms for s in common)
+    assert not any("ahead_cpu_ms" in one[s].report.timings_ms for s in common)
