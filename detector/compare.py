@@ -89,7 +89,8 @@ class PipelineLike(Protocol):
         """``compare`` and its trace (``query_matched``: the query keypoints statically matched; may be None);
         ``ref_dense=`` and ``method=`` as for ``compare``. The confirmation also passes ``regions_needed=``
         (``NeedsRegions``): a pipeline may stop before its regions when it says False, or ignore it (a full
-        comparison gives the same verdict)."""
+        comparison gives the same verdict); and ``matches=`` when another worker matched that pair ahead
+        (``Spares``): the backend's own matches of the two feature sets, to be used instead of matching."""
         ...
 
 
