@@ -270,7 +270,8 @@ class Pipeline:
         ``matches``: ``backend.match(ref_feats, query_feats)`` computed elsewhere — another worker process with
         the same model matched this pair while this one compared the first reference (``detector.compare``,
         matching ahead) — used instead of matching again (the same matches: same model, same inputs). Ignored
-        when the reference's features must be rescaled to the query's size first (they would match otherwise)."""
+        when features are extracted here or the reference's are rescaled to the query's size (those would
+        match otherwise)."""
         c = self.conf
         if method not in (None, "", "homography", "parallax"):
             raise ConfigError(f"pipeline: method override must be 'homography', 'parallax' or empty, got {method!r}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import bisect
 from collections.abc import Iterable, Sequence
+from operator import attrgetter
 from pathlib import Path
 
 import msgspec
@@ -84,7 +85,7 @@ def interpolate(poses: Sequence[StampedPose], stamp: float, max_gap: float = 1.0
     """
     if not poses or stamp < poses[0].stamp or stamp > poses[-1].stamp:
         return None
-    i = bisect.bisect_left(poses, stamp, key=_stamp)  # O(log n): buffers hold thousands of poses
+    i = bisect.bisect_left(poses, stamp, key=attrgetter("stamp"))  # O(log n): buffers hold thousands of poses
     if poses[i].stamp == stamp:
         return poses[i].pose
     a, b = poses[i - 1], poses[i]
@@ -98,9 +99,6 @@ def interpolate(poses: Sequence[StampedPose], stamp: float, max_gap: float = 1.0
     rot = ra * Rotation.from_rotvec((ra.inv() * b.pose.rotation).as_rotvec() * s)
     return Pose.from_rt(rot, pos)
 
-
-def _stamp(p: StampedPose) -> float:
-    return p.stamp
 
 
 class TumFormatError(ValueError):

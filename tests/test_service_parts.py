@@ -393,11 +393,9 @@ def test_only_an_idle_worker_other_than_the_frames_own_is_lent_for_a_matching_ah
         assert spares.match_ahead(b, "r", "q") is None  # a busy, c lent: none left
         release.set()
         assert first.result(5)[0] == "c: r × q"
-        time.sleep(0.05)
-        again = spares.match_ahead(b, "r2", "q2")  # c given back after its call
+        again = spares.match_ahead(b, "r2", "q2")  # c given back with its call's result
         assert again is not None and again.result(5)[0] == "c: r2 × q2"
         spares.working(a, False)
-        time.sleep(0.05)
         spares.working(c, True)
         assert spares.match_ahead(b, "r3", "q3").result(5)[0] == "a: r3 × q3"  # never the frame's own (b)
     finally:
