@@ -4,7 +4,9 @@
 
 Everything runs as in ``fleetwatch up``: a router in this process, the store and the detector(s) as
 ``spawn`` children, robots published from this process (a simulated query pass of sim site ``demo``,
-rendered once and cached under ``runs/bench/``, replayed with wall-clock stamps, 20 Hz poses).
+rendered once and cached under ``runs/bench/``, replayed with wall-clock stamps: its recorded 20 Hz poses and
+the frame nearest in time at ``--hz``; the robots' loop sleeps until its next message, so it takes ~1 % of a
+core with eight robots and leaves the two cores to the detector it measures).
 
 1. **Latency**: one robot at 1 Hz. ``latency_ms`` (frame put → report put, the publisher's clock) against
    ``pipeline_ms`` (the detector's own time in extract + compare, measured in the service): the rest is
@@ -108,39 +110,57 @@ class Robots:
         self.pose = {r: session.declare_publisher(keys.pose(conf.site, r), encoding=enc) for r in self.ids}
         self.frames, self.poses, self.rate = frames, poses, rate
         self.sent: dict[str, list[tuple[int, float]]] = {r: [] for r in self.ids}
+        self.cpu_share = float("nan")  # the robots' own CPU over their run, in cores (their thread's CPU time / wall)
         self.stop = threading.Event()
         self.t = threading.Thread(target=self._run, daemon=True)
         self.t.start()
 
     def _run(self) -> None:
+        """Each robot replays the recorded pass from its own offset: every recorded pose and the frame nearest
+        in time, stamped on the wall clock with the recorded spacing. The recorded poses are sent as they are
+        (no resampling here: the detector interpolates, as for a real robot), and the loop sleeps until its
+        next message, so the simulated robots take little of the two cores the detector is measured on."""
+        import bisect
+
         import msgspec
 
         from fleet import messages
-        from fleet.geometry import interpolate
 
         run_t0 = self.frames[0].stamp
         span = self.frames[-1].stamp - run_t0
+        frame_t = [f.stamp for f in self.frames]
+        pose_t = [p.stamp for p in self.poses]
         wall0 = time.time()
+        cpu0 = time.thread_time()
         n = len(self.ids)
         next_frame = {r: wall0 + 0.3 + i / (self.rate * n) for i, r in enumerate(self.ids)}  # poses first
         seqs = dict.fromkeys(self.ids, 0)
-        pseq = 0
+        pseqs = dict.fromkeys(self.ids, 0)
         offsets = {r: i * span / max(1, n) for i, r in enumerate(self.ids)}  # robots spread along the path
+        last_rt: dict[str, float] = {}  # the recorded time each robot's poses were sent up to
         next_pose = wall0
         while not self.stop.is_set():
             now = time.time()
-            if now >= next_pose:
+            if now >= next_pose:  # 20 Hz: the recorded poses each robot has passed since the last round
                 for r in self.ids:
                     rt = run_t0 + (now - wall0 + offsets[r]) % span
-                    p = interpolate(self.poses, rt, max_gap=1.0)
-                    if p is not None:
-                        self.pose[r].put(messages.encode(messages.PoseMsg(r, now, pseq, p)))
-                pseq += 1
+                    after = last_rt.get(r)
+                    if after is None or rt < after:  # the start, or the pass begins again: its latest pose
+                        first = max(0, bisect.bisect_right(pose_t, rt) - 1)
+                    else:
+                        first = bisect.bisect_right(pose_t, after)
+                    for k in range(first, bisect.bisect_right(pose_t, rt)):
+                        self.pose[r].put(messages.encode(messages.PoseMsg(r, now + (pose_t[k] - rt), pseqs[r],
+                                                                          self.poses[k].pose)))
+                        pseqs[r] += 1
+                    last_rt[r] = rt
                 next_pose += 0.05
             for r in self.ids:
                 if now >= next_frame[r] and now < next_pose - 0.01:  # a pose after the frame follows soon
                     rt = run_t0 + (now - wall0 + offsets[r]) % span
-                    k = int(np.argmin([abs(f.stamp - rt) for f in self.frames]))
+                    k = bisect.bisect_left(frame_t, rt)
+                    if k == len(frame_t) or (k > 0 and rt - frame_t[k - 1] <= frame_t[k] - rt):
+                        k -= 1  # the nearest recorded frame
                     f = self.frames[k]
                     stamp = now + (f.stamp - rt)
                     msg = msgspec.structs.replace(f, robot_id=r, stamp=stamp, seq=seqs[r])
@@ -148,7 +168,10 @@ class Robots:
                     self.sent[r].append((seqs[r], time.monotonic()))
                     seqs[r] += 1
                     next_frame[r] += 1.0 / self.rate
-            time.sleep(0.002)
+            # the next pose round, or a frame's time (a frame due now waits for the round: see above)
+            wake = min(next_pose, *(t for t in next_frame.values() if t > now))
+            self.stop.wait(max(0.0, wake - time.time()))
+        self.cpu_share = (time.thread_time() - cpu0) / max(1e-9, time.time() - wall0)
 
     def close(self) -> None:
         self.stop.set()
@@ -236,6 +259,7 @@ def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, 
         "in_service_p50": float(np.median(in_service)) if in_service else float("nan"),
         "store_wait_p50": float(np.median([t["store_wait_ms"] for t in tm])) if tm else float("nan"),
         "transit_p50": float(np.median(transit)) if transit else float("nan"),
+        "robots_cpu": robots.cpu_share,  # this benchmark's simulated robots, on the detector's cores
         "reasons": sorted({r.report.reason.split(':')[0] for r in got if r.report.status != 'ok'})[:3],
     }
 
@@ -372,11 +396,11 @@ def main() -> int:
                 last = by_n[target_n]
                 rows.append((f"{target_n} robots at {args.hz:g} Hz, workers = {args.workers}: reported / p50 / p95 "
                              "latency / CPU per frame p50 and mean / share of frames confirmed against a 2nd reference"
-                             " / with a matching ahead",
+                             " / with a matching ahead / the simulated robots' own CPU (this process, the same cores)",
                              f"{last['share_reported'] * 100:.0f} % ({last['reported_fps']:.2f} reports/s) / "
                              f"{last['lat_p50']:.0f} / {last['lat_p95']:.0f} ms / {last['cpu_p50']:.0f} and "
                              f"{last['cpu_mean']:.0f} ms / {last['share_confirmed'] * 100:.0f} % / "
-                             f"{last['share_ahead'] * 100:.0f} %", ""))
+                             f"{last['share_ahead'] * 100:.0f} % / {last['robots_cpu'] * 100:.1f} % of a core", ""))
                 accept = [
                     (f"{target_n} robots at {args.hz:g} Hz: ≥ 95 % of frames reported", last["share_reported"] >= 0.95,
                      f"{last['share_reported'] * 100:.1f} %"),
