@@ -110,7 +110,7 @@ class Robots:
         self.pose = {r: session.declare_publisher(keys.pose(conf.site, r), encoding=enc) for r in self.ids}
         self.frames, self.poses, self.rate = frames, poses, rate
         self.sent: dict[str, list[tuple[int, float]]] = {r: [] for r in self.ids}
-        self.cpu_share = float("nan")  # the robots' own CPU over their run, in cores (their thread's CPU time / wall)
+        self.cpu_share = float("nan")  # their thread's CPU time over their run ÷ wall time (zenoh's threads not in it)
         self.stop = threading.Event()
         self.t = threading.Thread(target=self._run, daemon=True)
         self.t.start()
@@ -396,7 +396,8 @@ def main() -> int:
                 last = by_n[target_n]
                 rows.append((f"{target_n} robots at {args.hz:g} Hz, workers = {args.workers}: reported / p50 / p95 "
                              "latency / CPU per frame p50 and mean / share of frames confirmed against a 2nd reference"
-                             " / with a matching ahead / the simulated robots' own CPU (this process, the same cores)",
+                             " / with a matching ahead / the simulated robots' CPU (their thread in this process, on "
+                             "the same cores; the bus's own threads not counted)",
                              f"{last['share_reported'] * 100:.0f} % ({last['reported_fps']:.2f} reports/s) / "
                              f"{last['lat_p50']:.0f} / {last['lat_p95']:.0f} ms / {last['cpu_p50']:.0f} and "
                              f"{last['cpu_mean']:.0f} ms / {last['share_confirmed'] * 100:.0f} % / "
