@@ -22,7 +22,9 @@ core with eight robots and leaves the two cores to the detector it measures).
 ✓/✗ line per target (8 robots at 1 Hz: ≥ 95 % reported and p95 ≤ 1 s; CPU per frame ≤ 120 ms and latency
 ≤ 250 ms at one robot). The detector matches the next reference ahead on an idle worker (``[detector]
 match_ahead``, ``detector.compare.Spares``); the CPU line counts the frame's own work, the table shows both,
-and ``--no-ahead`` runs the same without it.
+and ``--no-ahead`` runs the same without it. One OpenCV SIFT extraction of the query frames is timed before
+and after the loads (``sift_probe``): hosts of this kind differ by 2.5× and a host's state moves, so the CPU
+line also gives the ratio to it (the 120 ms target stood for ~1.7×).
 4. **Store lookup** at 100 k keyframes (a 10 km patrol, one every 0.1 m): ``KeyframeIndex.query`` and
    ``ReferenceStore.answer`` (no features), in-process, median of 2000 queries near the path.
 
@@ -264,6 +266,31 @@ def run_load(conf, frames, poses, n_robots: int, n_detectors: int, rate: float, 
     }
 
 
+def sift_probe(frames, n: int = 20, rounds: int = 2) -> float:
+    """CPU ms of one OpenCV SIFT extraction (one thread; each of ``n`` query frames' lowest of ``rounds``, as
+    ``bench_frame_cost.py`` takes it; their median): the host's speed now.
+
+    Hosts of this machine kind differ by 2.5× and one host's state moves between runs, so the CPU target is
+    read as a ratio to this (issue 10: 120 ms stood for ~1.7× one SIFT extraction on the host that set it),
+    measured before and after the loads of the same run."""
+    import cv2
+
+    from detector.features import get_backend
+    from fleet import images
+
+    cv2.setNumThreads(1)
+    sift = get_backend("sift", {"threads": 1})
+    imgs = [images.frame_image(f) for f in frames[:: max(1, len(frames) // n)][:n]]
+    sift.extract(imgs[0])  # the first call also allocates
+    cpu = [np.inf] * len(imgs)
+    for _ in range(rounds):
+        for i, img in enumerate(imgs):
+            c0 = time.thread_time()
+            sift.extract(img)
+            cpu[i] = min(cpu[i], (time.thread_time() - c0) * 1e3)
+    return float(np.median(cpu))
+
+
 def store_lookup(n: int = 100_000, queries: int = 2000) -> tuple[float, float]:
     """Median ms of ``KeyframeIndex.query`` and of ``ReferenceStore.answer`` at ``n`` keyframes."""
     from fleet.geometry import OPTICAL_FROM_BASE_FORWARD, Pose
@@ -344,6 +371,7 @@ def main() -> int:
             conf = fleet_conf(ep, nmax, args.backend)
             clean, query = sim_runs(conf, None)
             frames, poses = load_query(query)
+            sift_before = sift_probe(frames)
             ready = procs.SPAWN.Event()
             st = procs.spawn(serve.main, conf, [str(clean)], name="store", ready_event=ready)
             try:
@@ -426,6 +454,15 @@ def main() -> int:
                                  "≥ 1.8 where cores allow"))
             finally:
                 procs.stop([st], timeout=20)
+            sift_after = sift_probe(frames)
+            rows.append(("host speed: one OpenCV SIFT extraction of the query frames (CPU ms, one thread, median of "
+                         "20 frames' lowest of 2), before / after the loads",
+                         f"{sift_before:.0f} / {sift_after:.0f} ms", ""))
+            if accept:  # the CPU line as the issue reads it: a ratio to the host's speed, before and after
+                what, ok, value = accept[2]
+                accept[2] = (what, ok, f"{value} = {lat['own_p50'] / sift_before:.2f}× / "
+                             f"{lat['own_p50'] / sift_after:.2f}× one SIFT extraction before / after the loads "
+                             "(the target stands for ~1.7×)")
     import os
 
     print(f"\nbackend `{args.backend}`, {os.cpu_count()} CPU cores, load average before "
