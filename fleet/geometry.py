@@ -100,7 +100,6 @@ def interpolate(poses: Sequence[StampedPose], stamp: float, max_gap: float = 1.0
     return Pose.from_rt(rot, pos)
 
 
-
 class TumFormatError(ValueError):
     """A TUM trajectory file that cannot be parsed; the message names the file and line."""
 
