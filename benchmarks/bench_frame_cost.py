@@ -28,6 +28,9 @@ its BatchNorms folded and its non-maximum suppression to OpenCV (``detector.lear
 three are measured in one process. ``--ahead`` adds the service's matching ahead (``detector.compare.Spares``):
 two worker processes, the frame compared on one while the other matches the next reference, against the same
 worker alone — wall ms from the query's features to the report (what the frame waits), reports compared.
+Every path's confirmation matches the service's ``confirm_keypoints`` strongest keypoints of each side;
+``--confirm-all`` adds the fast path with the confirmation at every keypoint (as before 2026-12-17, 19:30 UTC),
+whose reports differ where the fewer points change the second comparison's verdict (counted).
 """
 
 from __future__ import annotations
@@ -60,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--onnx", action="store_true",
                     help="also the fast path with XFeat's network in ONNX Runtime (backend runtime = \"onnxruntime\", "
                          "the [onnx] extra); its reports are compared with the torch fast path's")
+    ap.add_argument("--confirm-all", action="store_true",
+                    help="add the fast path with the confirmation at every keypoint (confirm_keypoints = 0)")
     ap.add_argument("--ahead", action="store_true",
                     help="also the comparisons in two worker processes, the next reference matched ahead on the "
                          "idle one, against one worker alone: wall ms per frame, reports compared")
@@ -106,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
                                             "fold_batchnorm": False})
         before._extractor._nms = XFeat._nms
         paths["contiguous"] = Pipeline(conf.detector.preset, backend=before)
+    if args.confirm_all:
+        paths["all"] = Pipeline(conf.detector.preset, backend=be)
+    n_confirm = int(SERVICE_CONF["confirm_keypoints"])
     jobs = []
     for f in frames[:: max(1, len(frames) // args.frames)][: args.frames]:
         base = interpolate(poses, f.stamp, max_gap=1.0)
@@ -122,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         qf = pipe.extract(img) if fast_path else be.extract(img)
         rep, _, _, _, _ = against_references(  # the service's own call (FrameComparison.process)
             pipe, img, qf, reply, reply.delta, lambda kf: images.decode(kf.jpeg, "jpeg"),
-            float(SERVICE_CONF["confirm_iou"]), use_method=args.method == "store", use_dense=fast_path)
+            float(SERVICE_CONF["confirm_iou"]), use_method=args.method == "store", use_dense=fast_path,
+            confirm_keypoints=0 if pipe is paths.get("all") else n_confirm)
         return (time.thread_time() - c0) * 1e3, msgspec.structs.replace(rep, timings_ms={})
 
     from detector import compare as compare_mod
@@ -137,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
 
     compare_mod.NeedsRegions.__call__ = counting
     cpu = {k: [np.inf] * len(jobs) for k in (*paths, "sift")}
-    same = same_onnx = same_contiguous = 0
+    same = same_onnx = same_contiguous = same_all = 0
     for _ in range(max(1, args.rounds)):
         for i, (img, reply) in enumerate(jobs):
             reps = {}
@@ -151,9 +160,10 @@ def main(argv: list[str] | None = None) -> int:
             same += reps["slow"] == reps["fast"]
             same_onnx += "onnx" in reps and reps["onnx"] == reps["fast"]
             same_contiguous += "contiguous" in reps and reps["contiguous"] == reps["fast"]
+            same_all += "all" in reps and reps["all"] == reps["fast"]
     n = len(jobs) * max(1, args.rounds)
-    ahead_rows = _ahead(conf, jobs, args.rounds, float(SERVICE_CONF["confirm_iou"]), args.method == "store") \
-        if args.ahead else None
+    ahead_rows = _ahead(conf, jobs, args.rounds, float(SERVICE_CONF["confirm_iou"]), args.method == "store",
+                        n_confirm) if args.ahead else None
     chosen = {r.method for _, r in jobs}
     preset_s = f"the preset's ({conf.detector.preset})"
     method = (f"the store's for this camera: {', '.join(sorted(m or preset_s for m in chosen))}"
@@ -166,12 +176,17 @@ def main(argv: list[str] | None = None) -> int:
           + (f"; the ONNX Runtime path's reports equal to the torch fast path's in {same_onnx} of {n}" if args.onnx
              else "")
           + (f"; the contiguous path's reports equal to the fast path's in {same_contiguous} of {n}" if args.contiguous
-             else "") + f"; second comparisons (confirmation) stopped after matching in {asked[False]} of "
+             else "")
+          + (f"; the confirmation at every keypoint gives the fast path's reports in {same_all} of {n}"
+             if args.confirm_all else "")
+          + f"; the confirmation's comparisons at the {n_confirm} strongest keypoints per side; second comparisons "
+          f"(confirmation) stopped after matching in {asked[False]} of "
           f"{asked[False] + asked[True]}\n")
     print("| path | CPU ms / frame, median | mean | ÷ one SIFT extraction (median) |\n|---|---|---|---|")
     labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"),
               ("contiguous", "fast path, XFeat as loaded (contiguous, BatchNorm apart) and kornia's NMS (before)"),
-              ("onnx", "fast path, XFeat in ONNX Runtime"), ("sift", "one OpenCV SIFT extraction"))
+              ("onnx", "fast path, XFeat in ONNX Runtime"),
+              ("all", "fast path, the confirmation at every keypoint (before)"), ("sift", "one OpenCV SIFT extraction"))
     for k, label in labels:
         if k not in cpu:
             continue
@@ -192,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if same == n and (ahead_rows is None or ahead_rows[1] == n) else 1
 
 
-def _ahead(conf: Any, jobs: list, rounds: int, iou: float, use_method: bool) -> tuple[dict, int, int, list]:
+def _ahead(conf: Any, jobs: list, rounds: int, iou: float, use_method: bool, keypoints: int
+           ) -> tuple[dict, int, int, list]:
     """The comparisons of each frame in a worker process, alone and with the next reference matched ahead on a
     second one (as the service does when a worker is idle): wall ms per frame, identical reports, uses."""
     import msgspec
@@ -218,7 +234,7 @@ def _ahead(conf: Any, jobs: list, rounds: int, iou: float, use_method: bool) -> 
                     t0 = time.perf_counter()
                     rep, _, _, _, _ = against_references(
                         own, img, qf, reply, reply.delta, lambda kf: images.decode(kf.jpeg, "jpeg"), iou,
-                        use_method=use_method,
+                        use_method=use_method, confirm_keypoints=keypoints,
                         ahead=(lambda rf, q: spares.match_ahead(own, rf, q)) if k == "ahead" else None)
                     wall[k][i] = min(wall[k][i], (time.perf_counter() - t0) * 1e3)
                     spares.working(own, False)

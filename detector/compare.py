@@ -22,7 +22,10 @@ frames cost one comparison; and it stops after matching when no region is one it
 view and its content held: ``NeedsRegions``), the usual case for a real change, because its own regions
 could then change nothing. Matching is most of what is left of it, and needs only the features: while the
 frame is compared with its best reference, an idle worker matches it with the next one (``Spares``), and
-the confirmation starts from those matches — the same report, a matching sooner.
+the confirmation starts from those matches — the same report, a matching sooner. The second comparison asks
+only whether the first one's regions hold in another view, so it matches the ``strongest`` 256 keypoints of
+each side (``confirm_keypoints``; the first comparison all of them): a tenth less CPU per frame at the median,
+F1 within 0.01 on the real dev set and the simulator, fewer false regions on both (BENCHMARKS.md).
 
 **A reference that cannot be compared** (its keyframe unreadable, blurred, with too few matches or too little
 overlap) gives way to the next candidate by pose, and the first that compares is the frame's reference
@@ -202,6 +205,17 @@ def first_that_compares(report: Report, others: Iterable[Callable[[], Report | N
     return report, 0
 
 
+def strongest(features: Features, n: int) -> Features:
+    """The ``n`` highest-scoring keypoints of ``features``, in their order (all of them when ``n`` ≤ 0 or
+    there are no more): the confirmation's second comparisons match these (``confirm_keypoints``). Equal
+    scores keep the earlier keypoint."""
+    if n <= 0 or len(features) <= n:
+        return features
+    keep = np.sort(np.argsort(-np.asarray(features.scores), kind="stable")[:n])
+    return msgspec.structs.replace(features, keypoints=features.keypoints[keep], scores=features.scores[keep],
+                                   descriptors=features.descriptors[keep])
+
+
 def wants_confirmation(report: Report) -> bool:
     """Whether another reference can change ``report``: it has regions to confirm, or ``unseen`` changes."""
     return report.status == "ok" and bool(report.regions or report.unseen)
@@ -214,9 +228,10 @@ def confirm(report: Report, seconds: Iterable[tuple[str, Callable[[NeedsRegions]
     the regions it ``confirmed`` and adds those of its own that show one of the report's ``unseen``
     changes (``shown_again``); returns the report, without ``unseen``, and that reference's name ("" when
     none could be compared: one reference is all there is, the regions stand and the unseen changes stay
-    untold). A comparison may return None (its reference could not be read). ``query_kp``: the query's
-    keypoints (query pixels). Each comparison is called with ``NeedsRegions`` of the report's regions and
-    unseen changes (``Pipeline.compare``'s ``regions_needed``)."""
+    untold). A comparison may return None (its reference could not be read). ``query_kp``: the query
+    keypoints (query pixels) the second comparisons compare, those their matched flags are of (the
+    ``strongest`` of the query's, ``against_references``). Each comparison is called with ``NeedsRegions`` of
+    the report's regions and unseen changes (``Pipeline.compare``'s ``regions_needed``)."""
     need = NeedsRegions(report.regions, query_kp, report.unseen)
     for name, run in seconds:
         out = run(need)
@@ -285,8 +300,8 @@ class Spares:
 def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, reply: messages.ReferenceReply,
                        delta: float, decode: Callable[[messages.Keyframe], np.ndarray | None],
                        confirm_iou: float | None, use_method: bool = True, use_dense: bool = True,
-                       ahead: Callable[[Features, Features], Future | None] | None = None
-                       ) -> tuple[Report, str, float, float, int]:
+                       ahead: Callable[[Features, Features], Future | None] | None = None,
+                       confirm_keypoints: int = 0) -> tuple[Report, str, float, float, int]:
     """One frame against the store's candidates, as the service compares it: the best candidate, then the
     multi-reference confirmation (``confirm``) against the next ones when it found regions (or unseen changes).
 
@@ -297,7 +312,10 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
     calibrated method (``ReferenceReply.method``); ``use_dense``: use the store's dense maps; ``ahead(ref, query)``:
     matches the next candidate with the query elsewhere while the best one is compared (``Spares.match_ahead``;
     None, or a call returning None: it is matched when compared) — the report's ``timings_ms`` then say what it
-    cost (``ahead_cpu_ms``, counted in the frame's CPU) and whether a comparison used it (``ahead_used``). Returns the
+    cost (``ahead_cpu_ms``, counted in the frame's CPU) and whether a comparison used it (``ahead_used``);
+    ``confirm_keypoints``: the confirmation's second comparisons match only the ``strongest`` this many keypoints
+    of each side (0: all; the service's default 256 of XFeat's 512 — it asks another reference whether the
+    regions hold there, which a registration from fewer points answers: BENCHMARKS.md). Returns the
     report, the confirming reference ("" when none), the ms spent on the comparison (with the candidates that
     could not be compared) and on the confirmation, and the index of the candidate compared (0 when none
     could be). ``benchmarks/bench_frame_cost.py`` times this same call."""
@@ -307,12 +325,13 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
     def stored(kf: messages.Keyframe) -> Features | None:
         return kf.features if kf.features is not None and kf.features.backend == backend else None
 
-    early: Future | None = None  # the next candidate's matches, computed on an idle worker meanwhile
+    q2 = strongest(qf, confirm_keypoints)  # the query's side of the confirmation's comparisons
+    early: Future | None = None  # the next candidate's confirmation matches, computed on an idle worker meanwhile
     used_early = False
     if ahead is not None and confirm_iou is not None and len(cands) > 1:
         f1 = stored(cands[1])
         if f1 is not None and tuple(f1.image_size) == tuple(qf.image_size):
-            early = ahead(f1, qf)
+            early = ahead(strongest(f1, confirm_keypoints), q2)
 
     def compare(kf: messages.Keyframe, needed: NeedsRegions | None = None) -> Second:
         nonlocal used_early
@@ -321,17 +340,19 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
             return cannot_compare(f"reference {kf.keyframe_id} does not decode", backend=backend), None
         rf = stored(kf)
         rf = pipeline.extract(ref) if rf is None else rf
+        q = qf
         kw: dict[str, Any] = {"ref_dense": kf.dense} if use_dense and kf.dense is not None else {}  # saves a pass
         if use_method and reply.method:  # calibrated on the clean run (detector.calibrate.check_method)
             kw["method"] = reply.method
-        if needed is not None:
+        if needed is not None:  # a confirmation's comparison
             kw["regions_needed"] = needed
-        if early is not None and kf is cands[1]:
-            try:
-                kw["matches"], used_early = early.result()[0], True
-            except Exception as e:  # noqa: BLE001 - the spare failed: this worker matches itself
-                log.warning("matching ahead failed (%s: %s); matched here", type(e).__name__, e)
-        rep, trace = pipeline.compare_traced(ref, img, rf, qf, delta, eps=reply.eps, **kw)
+            rf, q = strongest(rf, confirm_keypoints), q2
+            if early is not None and kf is cands[1]:
+                try:
+                    kw["matches"], used_early = early.result()[0], True
+                except Exception as e:  # noqa: BLE001 - the spare failed: this worker matches itself
+                    log.warning("matching ahead failed (%s: %s); matched here", type(e).__name__, e)
+        rep, trace = pipeline.compare_traced(ref, img, rf, q, delta, eps=reply.eps, **kw)
         return rep, getattr(trace, "query_matched", None)
 
     t0 = time.perf_counter()
@@ -345,7 +366,7 @@ def against_references(pipeline: PipelineLike, img: np.ndarray, qf: Features, re
     rest = reply.candidates[used + 1:]
     if confirm_iou is not None and wants_confirmation(report) and rest:
         report, confirmed_by = confirm(report, ((o.keyframe_id, lambda need, o=o: compare(o, need)) for o in rest),
-                                       confirm_iou, qf.keypoints)
+                                       confirm_iou, q2.keypoints)
     elif report.unseen:  # untold: a published report carries anomalies only
         report = msgspec.structs.replace(report, unseen=[])
     t_confirm = (time.perf_counter() - t0) * 1e3 - t_compare
@@ -525,7 +546,8 @@ class FrameComparison:
             pipeline, img, qf, reply, delta, self._reference_image,
             float(self.sc["confirm_iou"]) if self.sc["confirm"] else None,
             use_method=self.conf.detector.method == "store",
-            ahead=None if spares is None else (lambda rf, q: spares.match_ahead(pipeline, rf, q)))
+            ahead=None if spares is None else (lambda rf, q: spares.match_ahead(pipeline, rf, q)),
+            confirm_keypoints=int(self.sc["confirm_keypoints"]))
         best = reply.candidates[used]  # the reference the frame was compared with
         timings = dict(report.timings_ms)
         # pipeline_ms: the vision work (query extraction + comparisons); the rest of latency is bus + sync

@@ -28,7 +28,7 @@ import numpy as np
 
 from detector.compare import first_that_compares, wants_confirmation
 from detector.metrics import DEFINITIONS, FrameScore, score_frame, summarize
-from fleet.conf import ConfigError, merge_conf
+from fleet.conf import ConfigError, check_number, merge_conf
 from fleet.dataset import Dataset, DatasetError, GroundTruth, Problem, Run, load_dataset
 from fleet.report import reason_class
 
@@ -56,6 +56,7 @@ default_conf: dict[str, Any] = {
     # confirms or does not refute stay, and the unseen changes it shows are added
     "confirm": True,
     "confirm_iou": 0.1,  # detector service's confirm_iou
+    "confirm_keypoints": 256,  # detector service's confirm_keypoints (the second comparisons' keypoints per side)
     "top_k": 3,  # references asked for per frame (the store's default top_k)
 }
 
@@ -310,22 +311,26 @@ def _score(job: Job, gt: GroundTruth, size: tuple[int, int], boxes: list, polygo
 
 def _confirm(pipeline: Any, report: Any, others: list[tuple[Any, Callable[[], np.ndarray]]], query: np.ndarray,
              q_feats: Any, delta: float, cached: Callable[[Any, Callable[[], np.ndarray]], tuple[np.ndarray, Any]],
-             iou: float, mkw: dict[str, Any]) -> tuple[Any, str]:
+             iou: float, mkw: dict[str, Any], keypoints: int = 0) -> tuple[Any, str]:
     """The detector service's multi-reference confirmation (``detector.compare.confirm``) over the frame's
-    other references by pose (``others``: those after the one compared)."""
-    from detector.compare import confirm
+    other references by pose (``others``: those after the one compared), at the ``strongest`` ``keypoints`` of
+    each side as the service's (``against_references``)."""
+    from detector.compare import confirm, strongest
+
+    q2 = None if q_feats is None else strongest(q_feats, keypoints)
 
     def against(key: Any, load: Callable[[], np.ndarray], need: Any) -> Any:
         try:
             img, feats = cached(key, load)
         except DatasetError:
             return None
-        rep, trace = pipeline.compare_traced(img, query, ref_feats=feats, query_feats=q_feats, delta=delta,
+        rf = feats if feats is None or q2 is None else strongest(feats, keypoints)
+        rep, trace = pipeline.compare_traced(img, query, ref_feats=rf, query_feats=q2, delta=delta,
                                              regions_needed=need, **mkw)
         return rep, getattr(trace, "query_matched", None)
 
     return confirm(report, ((str(k[1]), lambda need, k=k, ld=ld: against(k, ld, need)) for k, ld in others),
-                   iou, None if q_feats is None else q_feats.keypoints)
+                   iou, None if q2 is None else q2.keypoints)
 
 
 def make_pipeline(conf: dict[str, Any]) -> Any:
@@ -341,6 +346,7 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
     Keys starting with ``_`` hold the per-frame ``FrameScore`` lists (ours, trivial) for pooling datasets.
     """
     conf = merge_conf(default_conf, conf, "eval")
+    check_number("eval.confirm_keypoints", conf["confirm_keypoints"], integer=True, minimum=0)
     t_start = time.perf_counter()
     ds = load_dataset(dataset)
     problems = list(ds.problems)
@@ -422,7 +428,7 @@ def evaluate(dataset: str | Path, out: str | Path | None, conf: dict[str, Any] |
             others = list(job.others[used:])
             if conf["confirm"] and wants_confirmation(report) and others:
                 report, rec["confirmed_by"] = _confirm(pipeline, report, others, query, q_feats, delta, cached,
-                                                       float(conf["confirm_iou"]), mkw)
+                                                       float(conf["confirm_iou"]), mkw, int(conf["confirm_keypoints"]))
             timings["compare_total"].append((time.perf_counter() - t) * 1e3)
             for k, v in (report.timings_ms or {}).items():
                 timings[k].append(float(v))

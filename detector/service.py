@@ -47,7 +47,7 @@ from detector.ownership import Camera, Item, Ownership, assign, rendezvous_owner
 from detector.poses import PoseBuffer
 from detector.publish import ReportPublisher, RobotStats, ServiceStats
 from fleet import bus, keys, messages, origin
-from fleet.conf import ConfigError, merge_conf
+from fleet.conf import ConfigError, check_number, merge_conf
 from fleet.config import FleetConfig
 from fleet.events import Event
 
@@ -74,6 +74,9 @@ default_conf: dict[str, Any] = {
     "store_wait_s": 60.0,  # at start, wait this long for the store before processing frames
     "confirm": True,  # multi-reference confirmation of regions (see detector.compare)
     "confirm_iou": 0.1,
+    # the confirmation's second comparisons match the strongest this many keypoints of each side (0: all):
+    # they ask whether the first one's regions hold in another view, which fewer points register well enough
+    "confirm_keypoints": 256,
     # the next reference matched ahead on an idle worker process (detector.compare.Spares); None = fleet.toml's
     # [detector] match_ahead
     "match_ahead": None,
@@ -102,6 +105,7 @@ class DetectorService:
         self.conf = conf
         self.id = detector_id
         self.sc = merge_conf(default_conf, service_conf, "detect-service")
+        check_number("detect-service.confirm_keypoints", self.sc["confirm_keypoints"], integer=True, minimum=0)
         pinned = list(robots or conf.detector.robots)
         for r in pinned:
             conf.robot(r)  # unknown robot → ConfigError naming it

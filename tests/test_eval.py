@@ -16,7 +16,7 @@ import pytest
 from test_dataset import STEP_M, make_pairs_dataset, make_runs_dataset
 
 from detector.evaluate import build_jobs, default_conf, evaluate
-from fleet.conf import merge_conf
+from fleet.conf import ConfigError, merge_conf
 from fleet.dataset import load_dataset
 from fleet.geometry import Pose
 from fleet.index import KeyframeIndex
@@ -232,3 +232,41 @@ def test_bad_frames_are_listed_and_the_rest_scored(tmp_path: Path) -> None:
     assert "000004.png: image is 10×10 but camera.toml says" in msgs
     report = (tmp_path / "out/report.md").read_text()
     assert "000003.json" in report and "## Input problems (not scored)" in report
+
+
+class CountingDetector(DiffDetector):
+    """The stand-in, recording each comparison's keypoints per side and whether it is a confirmation's."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sides: list[tuple[int, int, bool, float]] = []
+
+    def compare(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None, regions_needed=None
+                ) -> Report:
+        self.sides.append((len(ref_feats), len(query_feats), regions_needed is not None,
+                           float(np.min(query_feats.scores))))
+        return super().compare(ref_image, query_image, ref_feats, query_feats, delta)
+
+    def compare_traced(self, ref_image, query_image, ref_feats=None, query_feats=None, delta=None,
+                       regions_needed=None):
+        return self.compare(ref_image, query_image, ref_feats, query_feats, delta, regions_needed), None
+
+
+def test_the_eval_confirms_at_the_strongest_keypoints_as_the_service_does(tmp_path: Path) -> None:
+    """``confirm_keypoints`` (the service's): the confirmation's comparisons match the strongest n keypoints
+    of each side, every other comparison all of them; 0: all; a bad value is an error naming the setting."""
+    root = make_runs_dataset(tmp_path / "ds")
+    for n in (40, 0):
+        det = CountingDetector()
+        evaluate(root, None, {"progress": False, "delta_subset": 0, "confirm_keypoints": n}, pipeline=det)
+        firsts = [s for s in det.sides if not s[2]]
+        seconds = [s for s in det.sides if s[2]]
+        assert seconds and min(min(a, b) for a, b, _, _ in firsts) > 40  # confirmations ran; more points than n
+        if n:
+            assert all(a == b == n for a, b, _, _ in seconds)
+            weakest_first = min(s[3] for s in firsts)
+            assert min(s[3] for s in seconds) > weakest_first  # the weak points left out
+        else:
+            assert all(a > n and b > n for a, b, _, _ in seconds)
+    with pytest.raises(ConfigError, match="confirm_keypoints"):
+        evaluate(root, None, {"progress": False, "confirm_keypoints": -1}, pipeline=DiffDetector())

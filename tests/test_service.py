@@ -302,6 +302,8 @@ def test_config_errors(router, write_fleet):
         service.DetectorService(conf, "bad/id")
     with pytest.raises(ConfigError, match="unknown setting 'nope'"):
         service.DetectorService(conf, "d1", service_conf={"nope": 1})
+    with pytest.raises(ConfigError, match=r"detect-service.confirm_keypoints = 'all'; expected an integer ≥ 0"):
+        service.DetectorService(conf, "d1", service_conf={"confirm_keypoints": "all"})
     import msgspec
 
     cam = msgspec.structs.replace(conf.robots[0].cameras[0], calibration="missing-calib.json")

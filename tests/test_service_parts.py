@@ -401,3 +401,65 @@ def test_only_an_idle_worker_other_than_the_frames_own_is_lent_for_a_matching_ah
     finally:
         release.set()
         spares.close()
+
+
+def test_the_confirmation_compares_the_strongest_keypoints_of_each_side():
+    """``confirm_keypoints``: the frame's first comparison matches every keypoint; the confirmation's second
+    comparisons (and the matching ahead for them) only the strongest n of each side, in their order; the
+    second comparison's matched flags are read against those n query keypoints."""
+    from concurrent.futures import Future
+
+    from detector.compare import against_references, strongest
+    from detector.pipeline import Trace
+    from fleet import messages
+    from fleet.features import Features
+    from fleet.report import Report
+
+    rng = np.random.default_rng(3)
+    kp = np.concatenate([rng.uniform(0, 30, (6, 2)), rng.uniform(50, 90, (6, 2))]).astype(np.float32)
+    scores = np.concatenate([rng.uniform(0.6, 1.0, 6), rng.uniform(0.0, 0.5, 6)]).astype(np.float32)
+    order = rng.permutation(12)  # the strong ones, all inside the region's box, interleaved with the weak ones
+    qf = Features(kp[order], scores[order], np.arange(12 * 8, dtype=np.float32).reshape(12, 8)[order], (100, 100),
+                  "stub")
+    top = strongest(qf, 6)
+    assert np.array_equal(top.keypoints, qf.keypoints[np.sort(np.argsort(-qf.scores)[:6])])
+    assert np.array_equal(top.descriptors, qf.descriptors[np.sort(np.argsort(-qf.scores)[:6])])
+    assert (top.keypoints < 30).all() and strongest(qf, 0) is qf and strongest(qf, 12) is qf
+    tied = Features(kp[:3], np.ones(3, np.float32), np.zeros((3, 8), np.float32), (100, 100), "stub")
+    assert np.array_equal(strongest(tied, 2).keypoints, kp[:2])  # equal scores: the earlier ones
+
+    seen = []
+
+    class Stub:
+        backend = type("B", (), {"name": "stub"})()
+
+        def compare_traced(self, ref, _img, rf, q, *_a, regions_needed=None, matches=None, **_k):
+            seen.append((len(rf), len(q), regions_needed is not None, matches))
+            if regions_needed is None:  # the first comparison: one region over the strong points
+                return Report(status="ok", regions=[region((0, 0, 40, 40))]), None
+            tr = Trace(query_kp=q.keypoints, query_matched=np.zeros(len(q), bool))  # none of them matched there
+            return Report(status="ok", regions=[]), tr
+
+    kfs = [messages.Keyframe(k, "front", 0.0, Pose(), 0.0, 0.0, b"", qf) for k in ("best", "next")]
+    asked = []
+
+    def ahead(rf, q):
+        asked.append((len(rf), len(q)))
+        f = Future()
+        f.set_result(("ahead", 1.0))
+        return f
+
+    def run(n, with_ahead=False):
+        seen.clear()
+        return against_references(Stub(), np.zeros((4, 4, 3), np.uint8), qf, messages.ReferenceReply(kfs), 0.5,
+                                  lambda kf: np.zeros((4, 4, 3), np.uint8), 0.1, confirm_keypoints=n,
+                                  ahead=ahead if with_ahead else None)
+
+    report, by, *_ = run(6)
+    assert seen == [(12, 12, False, None), (6, 6, True, None)] and by == "next"
+    # the six query points in the box found no counterpart there: its content is not held, the region stands
+    assert [r.bbox for r in report.regions] == [(0, 0, 40, 40)]
+    report, *_ = run(6, with_ahead=True)
+    assert asked == [(6, 6)] and seen[1] == (6, 6, True, "ahead") and report.timings_ms["ahead_used"] == 1.0
+    run(0)
+    assert seen == [(12, 12, False, None), (12, 12, True, None)]
