@@ -21,8 +21,8 @@ same frames' XFeat features (query against reference): kornia eager as the backe
 ``width_confidence`` 0.95), eager without pruning, and — with ``--openvino`` — its six layers without pruning
 (a fixed graph: an export cannot follow pruning's data-dependent point counts) converted by OpenVINO's PyTorch
 frontend with dynamic point counts, CPU ms per match (median per round), and how many matches above Δ = 0.6
-it shares with the default's. ONNX Runtime has no LighterGlue column: the TorchScript ONNX exporter fails on
-its attention with dynamic point counts (opset 17).
+it shares with the default's. ONNX Runtime has no LighterGlue column: torch 2.13's TorchScript ONNX exporter
+(opset 17) stopped on this graph with dynamic point counts (an IndexError in its ``transpose`` symbolic).
 """
 
 from __future__ import annotations
