@@ -24,7 +24,8 @@ core with eight robots and leaves the two cores to the detector it measures).
 match_ahead``, ``detector.compare.Spares``); the CPU line counts the frame's own work, the table shows both,
 and ``--no-ahead`` runs the same without it. One OpenCV SIFT extraction of the query frames is timed before
 and after the loads (``sift_probe``): hosts of this kind differ by 2.5× and a host's state moves, so the CPU
-line also gives the ratio to it (the 120 ms target stood for ~1.7×).
+and the one-robot latency lines are read as the issue reads every target, as ratios to it (the 120 ms stood for
+~1.7×, so the 250 ms for ~3.5×; ``against_host``); the eight-robot lines stay absolute (a fixed load).
 4. **Store lookup** at 100 k keyframes (a 10 km patrol, one every 0.1 m): ``KeyframeIndex.query`` and
    ``ReferenceStore.answer`` (no features), in-process, median of 2000 queries near the path.
 
@@ -38,6 +39,7 @@ import statistics
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -291,6 +293,27 @@ def sift_probe(frames, n: int = 20, rounds: int = 2) -> float:
     return float(np.median(cpu))
 
 
+# The issue's targets as ratios to one SIFT extraction (its own reading: "120 ms is about 1.7× that", so its
+# host extracted SIFT in ~70.6 ms); a frame's cost and a lone frame's latency scale with the host, and hosts
+# of this kind differ by 2.5×. The eight-robot lines stay absolute: a fixed load is a heavier one on a slower
+# host, so a queue's share reported and p95 do not scale with its speed.
+SIFT_MS_OF_TARGETS = 120.0 / 1.7
+CPU_TARGET_MS, LATENCY_TARGET_MS = 120.0, 250.0
+
+
+def against_host(value_ms: float, target_ms: float, sift_ms: Sequence[float]) -> tuple[bool, str]:
+    """Is ``value_ms`` within ``target_ms``, read as the issue reads its targets: as a ratio to one SIFT
+    extraction on this host (``sift_probe``, before and after the loads)? Met when the ratio to the *faster*
+    probe (the stricter reading) is within the target's ratio, whatever the milliseconds: a fast host can be
+    under the milliseconds and over the ratio. Returns the verdict and the figures it stands on."""
+    ratios = [value_ms / s for s in sift_ms]
+    limit = target_ms / SIFT_MS_OF_TARGETS
+    ok = max(ratios) <= limit
+    shown = " / ".join(f"{r:.2f}×" for r in ratios)
+    return ok, (f"{value_ms:.0f} ms = {shown} one SIFT extraction before / after the loads (the target "
+                f"stands for ~{limit:.2f}×)")
+
+
 def store_lookup(n: int = 100_000, queries: int = 2000) -> tuple[float, float]:
     """Median ms of ``KeyframeIndex.query`` and of ``ReferenceStore.answer`` at ``n`` keyframes."""
     from fleet.geometry import OPTICAL_FROM_BASE_FORWARD, Pose
@@ -436,10 +459,8 @@ def main() -> int:
                     (f"{target_n} robots at {args.hz:g} Hz: p95 latency ≤ 1 s", last["lat_p95"] <= 1000,
                      f"{last['lat_p95']:.0f} ms"),
                     ("CPU per frame ≤ 120 ms (1 robot, reference features cached, p50, without the matching ahead "
-                     "on the idle worker)", lat["own_p50"] <= 120,
-                     f"{lat['own_p50']:.0f} ms (with it {lat['cpu_p50']:.0f} ms)"),
-                    ("latency frame → report at 1 robot ≤ 250 ms (p50)", lat["lat_p50"] <= 250,
-                     f"{lat['lat_p50']:.0f} ms"),
+                     "on the idle worker)", False, "(read after the second host probe)"),
+                    ("latency frame → report at 1 robot ≤ 250 ms (p50)", False, "(read after the second host probe)"),
                 ]
                 n_sat = nmax
                 if args.scaleout or len(counts) > 1:
@@ -458,11 +479,13 @@ def main() -> int:
             rows.append(("host speed: one OpenCV SIFT extraction of the query frames (CPU ms, one thread, median of "
                          "20 frames' lowest of 2), before / after the loads",
                          f"{sift_before:.0f} / {sift_after:.0f} ms", ""))
-            if accept:  # the CPU line as the issue reads it: a ratio to the host's speed, before and after
-                what, ok, value = accept[2]
-                accept[2] = (what, ok, f"{value} = {lat['own_p50'] / sift_before:.2f}× / "
-                             f"{lat['own_p50'] / sift_after:.2f}× one SIFT extraction before / after the loads "
-                             "(the target stands for ~1.7×)")
+            if accept:  # the per-frame lines as the issue reads them: ratios to the host's speed, before and after
+                sift = (sift_before, sift_after)
+                what, _, value = accept[2]
+                ok, shown = against_host(lat["own_p50"], CPU_TARGET_MS, sift)
+                accept[2] = (what, ok, f"{shown}; with it {lat['cpu_p50']:.0f} ms")
+                what, _, _ = accept[3]
+                accept[3] = (what, *against_host(lat["lat_p50"], LATENCY_TARGET_MS, sift))
     import os
 
     print(f"\nbackend `{args.backend}`, {os.cpu_count()} CPU cores, load average before "
