@@ -31,6 +31,9 @@ worker alone — wall ms from the query's features to the report (what the frame
 Every path's confirmation matches the service's ``confirm_keypoints`` strongest keypoints of each side;
 ``--confirm-all`` adds the fast path with the confirmation at every keypoint (as before 2026-12-17, 19:30 UTC),
 whose reports differ where the fewer points change the second comparison's verdict (counted).
+The fast path's row "in its two networks alone" is the CPU of the backend's own calls (XFeat's pass with its
+dense map, each LighterGlue matching; each frame's lowest of the rounds): the floor of a frame with these
+networks at these settings, were registration, evidence, proposals and verification free.
 """
 
 from __future__ import annotations
@@ -125,6 +128,26 @@ def main(argv: list[str] | None = None) -> int:
         if reply.candidates:
             jobs.append((images.frame_image(f), reply))
 
+    # The fast path's time in the two networks (the backend's XFeat pass with its dense map, and each
+    # LighterGlue matching, pre- and post-processing included): what is left of a frame if everything else
+    # (registration, evidence, proposals, verification, the confirmation's glue) cost nothing.
+    in_nets = [0.0]
+    timing = [False]
+
+    def timed(f: Any) -> Any:
+        def call(*a: Any, **k: Any) -> Any:
+            if not timing[0]:
+                return f(*a, **k)
+            c0 = time.thread_time()
+            try:
+                return f(*a, **k)
+            finally:
+                in_nets[0] += (time.thread_time() - c0) * 1e3
+        return call
+
+    for name in ("extract_dense", "match"):
+        setattr(be, name, timed(getattr(be, name)))
+
     def run(pipe: Pipeline, img: np.ndarray, reply: messages.ReferenceReply, fast_path: bool):
         c0 = time.thread_time()
         qf = pipe.extract(img) if fast_path else be.extract(img)
@@ -145,15 +168,19 @@ def main(argv: list[str] | None = None) -> int:
         return out
 
     compare_mod.NeedsRegions.__call__ = counting
-    cpu = {k: [np.inf] * len(jobs) for k in (*paths, "sift")}
+    cpu = {k: [np.inf] * len(jobs) for k in (*paths, "sift", "nets")}
     same = same_onnx = same_contiguous = same_all = 0
     for _ in range(max(1, args.rounds)):
         for i, (img, reply) in enumerate(jobs):
             reps = {}
             for k, pipe in paths.items():
                 pipe._dense_cache.clear()  # no maps of this frame's images yet (the slow path's premise)
+                in_nets[0], timing[0] = 0.0, k == "fast"
                 t, reps[k] = run(pipe, img, reply, k != "slow")
+                timing[0] = False
                 cpu[k][i] = min(cpu[k][i], t)
+                if k == "fast":
+                    cpu["nets"][i] = min(cpu["nets"][i], in_nets[0])
             c0 = time.thread_time()
             sift.extract(img)
             cpu["sift"][i] = min(cpu["sift"][i], (time.thread_time() - c0) * 1e3)
@@ -186,7 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     labels = (("slow", "slow path (before)"), ("fast", "fast path (now)"),
               ("contiguous", "fast path, XFeat as loaded (contiguous, BatchNorm apart) and kornia's NMS (before)"),
               ("onnx", "fast path, XFeat in ONNX Runtime"),
-              ("all", "fast path, the confirmation at every keypoint (before)"), ("sift", "one OpenCV SIFT extraction"))
+              ("all", "fast path, the confirmation at every keypoint (before)"),
+              ("nets", "… of the fast path, in its two networks alone (XFeat's pass, LighterGlue's matchings)"),
+              ("sift", "one OpenCV SIFT extraction"))
     for k, label in labels:
         if k not in cpu:
             continue
@@ -203,7 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     ok = med["fast"] <= TARGET_MS
     print(f"\n{'✓' if ok else '✗'} CPU per frame ≤ {TARGET_MS:.0f} ms (fast path, median): {med['fast']:.0f} ms "
           f"({med['fast'] / med['sift']:.2f}× one SIFT extraction; the target was set at ~1.7×); fast ÷ slow "
-          f"{med['fast'] / med['slow']:.2f}")
+          f"{med['fast'] / med['slow']:.2f}; its two networks alone {med['nets']:.0f} ms "
+          f"({med['nets'] / med['sift']:.2f}×), everything else {med['fast'] - med['nets']:.0f} ms (difference of the "
+          "medians)")
     return 0 if same == n and (ahead_rows is None or ahead_rows[1] == n) else 1
 
 
