@@ -272,9 +272,9 @@ def sift_probe(frames, n: int = 20, rounds: int = 2) -> float:
     """CPU ms of one OpenCV SIFT extraction (one thread; each of ``n`` query frames' lowest of ``rounds``, as
     ``bench_frame_cost.py`` takes it; their median): the host's speed now.
 
-    Hosts of this machine kind differ by 2.5× and one host's state moves between runs, so the CPU target is
-    read as a ratio to this (issue 10: 120 ms stood for ~1.7× one SIFT extraction on the host that set it),
-    measured before and after the loads of the same run."""
+    Hosts of this machine kind differ by 2.5× and one host's state moves between runs, so the per-frame targets
+    are read as ratios to this (``against_host``; issue 10: 120 ms stood for ~1.7× one SIFT extraction on the
+    host that set it), measured before and after the loads of the same run."""
     import cv2
 
     from detector.features import get_backend
@@ -301,16 +301,18 @@ SIFT_MS_OF_TARGETS = 120.0 / 1.7
 CPU_TARGET_MS, LATENCY_TARGET_MS = 120.0, 250.0
 
 
-def against_host(value_ms: float, target_ms: float, sift_ms: Sequence[float]) -> tuple[bool, str]:
+def against_host(value_ms: float, target_ms: float, sift_ms: Sequence[float],
+                 probes: str = "before / after the loads") -> tuple[bool, str]:
     """Is ``value_ms`` within ``target_ms``, read as the issue reads its targets: as a ratio to one SIFT
     extraction on this host (``sift_probe``, before and after the loads)? Met when the ratio to the *faster*
     probe (the stricter reading) is within the target's ratio, whatever the milliseconds: a fast host can be
-    under the milliseconds and over the ratio. Returns the verdict and the figures it stands on."""
+    under the milliseconds and over the ratio. ``probes`` names the SIFT timings in the text. Returns the
+    verdict and the figures it stands on."""
     ratios = [value_ms / s for s in sift_ms]
     limit = target_ms / SIFT_MS_OF_TARGETS
     ok = max(ratios) <= limit
     shown = " / ".join(f"{r:.2f}×" for r in ratios)
-    return ok, (f"{value_ms:.0f} ms = {shown} one SIFT extraction before / after the loads (the target "
+    return ok, (f"{value_ms:.0f} ms = {shown} one SIFT extraction {probes} (the target "
                 f"stands for ~{limit:.2f}×)")
 
 
@@ -458,9 +460,6 @@ def main() -> int:
                      f"{last['share_reported'] * 100:.1f} %"),
                     (f"{target_n} robots at {args.hz:g} Hz: p95 latency ≤ 1 s", last["lat_p95"] <= 1000,
                      f"{last['lat_p95']:.0f} ms"),
-                    ("CPU per frame ≤ 120 ms (1 robot, reference features cached, p50, without the matching ahead "
-                     "on the idle worker)", False, "(read after the second host probe)"),
-                    ("latency frame → report at 1 robot ≤ 250 ms (p50)", False, "(read after the second host probe)"),
                 ]
                 n_sat = nmax
                 if args.scaleout or len(counts) > 1:
@@ -481,11 +480,11 @@ def main() -> int:
                          f"{sift_before:.0f} / {sift_after:.0f} ms", ""))
             if accept:  # the per-frame lines as the issue reads them: ratios to the host's speed, before and after
                 sift = (sift_before, sift_after)
-                what, _, value = accept[2]
                 ok, shown = against_host(lat["own_p50"], CPU_TARGET_MS, sift)
-                accept[2] = (what, ok, f"{shown}; with it {lat['cpu_p50']:.0f} ms")
-                what, _, _ = accept[3]
-                accept[3] = (what, *against_host(lat["lat_p50"], LATENCY_TARGET_MS, sift))
+                accept.append(("CPU per frame ≤ 120 ms (1 robot, reference features cached, p50, without the "
+                               "matching ahead on the idle worker)", ok, f"{shown}; with it {lat['cpu_p50']:.0f} ms"))
+                accept.append(("latency frame → report at 1 robot ≤ 250 ms (p50)",
+                               *against_host(lat["lat_p50"], LATENCY_TARGET_MS, sift)))
     import os
 
     print(f"\nbackend `{args.backend}`, {os.cpu_count()} CPU cores, load average before "

@@ -19,7 +19,8 @@ preset``: always the preset's). One torch / OpenCV thread; CPU time of this thre
 The two paths alternate frame by frame (machine load hits both alike), and their reports are compared:
 they must be identical (the speed-up changes no output). One OpenCV SIFT extraction of the same frame is
 timed beside them, because hosts of this machine kind differ by 2.5× (issue 10): the 120 ms target is
-about 1.7× one SIFT extraction on the host that set it. Prints a markdown table and the ✓/✗ line, and
+about 1.7× one SIFT extraction on the host that set it, and the ✓/✗ line reads it so (``bench_fleet.against_host``).
+Prints a markdown table and the ✓/✗ line, and
 how many of the confirmation's second comparisons stopped after matching (``detector.compare.NeedsRegions``).
 ``--onnx`` adds the fast path with XFeat's network in ONNX Runtime (``runtime = "onnxruntime"``, the
 ``[onnx]`` extra; the store and the other two paths then run torch), its reports compared with the torch
@@ -48,8 +49,6 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-
-TARGET_MS = 120.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -229,9 +228,8 @@ def main(argv: list[str] | None = None) -> int:
         print("| path | wall ms / frame, median | mean | p90 |\n|---|---|---|---|")
         for k, label in (("alone", "one worker"), ("ahead", "two workers, the next reference matched ahead")):
             print(f"| {label} | {np.median(wall[k]):.0f} | {np.mean(wall[k]):.0f} | {np.percentile(wall[k], 90):.0f} |")
-    ok = med["fast"] <= TARGET_MS
-    print(f"\n{'✓' if ok else '✗'} CPU per frame ≤ {TARGET_MS:.0f} ms (fast path, median): {med['fast']:.0f} ms "
-          f"({med['fast'] / med['sift']:.2f}× one SIFT extraction; the target was set at ~1.7×); fast ÷ slow "
+    ok, shown = bf.against_host(med["fast"], bf.CPU_TARGET_MS, (med["sift"],), "of the same frames")  # as the issue
+    print(f"\n{'✓' if ok else '✗'} CPU per frame ≤ {bf.CPU_TARGET_MS:.0f} ms (fast path, median): {shown}; fast ÷ slow "
           f"{med['fast'] / med['slow']:.2f}; its two networks alone {med['nets']:.0f} ms "
           f"({med['nets'] / med['sift']:.2f}×), everything else {med['fast'] - med['nets']:.0f} ms (difference of the "
           "medians)")
